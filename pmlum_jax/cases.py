@@ -1,4 +1,4 @@
-"""The paper's twelve experiments (Section 4; METHOD.md §5), with their ambiguities as options.
+"""The paper's twelve experiments (Section 4; docs/method.md §5), with their ambiguities as options.
 
 Defaults are the paper's literal reading: initial angles and case B's velocity with the signs
 as printed (all +), case C's disturbance on every joint. AAAP2's printed q_d does not reach

@@ -1,4 +1,4 @@
-"""The two control stages and the switching logic (paper eqs. 14-45; METHOD.md §3-4).
+"""The two control stages and the switching logic (paper eqs. 14-45; docs/method.md §3-4).
 
 Every function is pure and works on one trajectory; batch with ``jax.vmap``. Joint indices
 are 0-based: links ``0..m-1`` are active, link ``m = n-1`` is passive, link ``m-1`` is the

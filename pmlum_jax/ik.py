@@ -1,4 +1,4 @@
-"""Inverse kinematics by differential evolution (paper Algorithm 1; METHOD.md §2).
+"""Inverse kinematics by differential evolution (paper Algorithm 1; docs/method.md §2).
 
 The population is the batch axis: one generation is a handful of vectorised array
 operations, and the whole search is a ``lax.while_loop``, so :func:`de_search` can itself be

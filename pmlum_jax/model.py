@@ -1,4 +1,4 @@
-"""Planar AmP manipulator: kinematics and dynamics (paper eqs. 1-4, 6-13; METHOD.md §1, §4).
+"""Planar AmP manipulator: kinematics and dynamics (paper eqs. 1-4, 6-13; docs/method.md §1, §4).
 
 Joint ``i`` (0-based here, 1-based in the paper) carries link ``i``; joints ``0..n-2`` are
 active, joint ``n-1`` is passive. Angles are relative and measured from the y axis; the
@@ -78,7 +78,7 @@ def _validate_arm(fields):
                          f"l={arrs['l'].tolist()} L={arrs['L'].tolist()}")
 
 
-# Tables 1-4 of the paper, one row (m, L, l, J) per link (METHOD.md §5).
+# Tables 1-4 of the paper, one row (m, L, l, J) per link (docs/method.md §5).
 PRESETS = {
     "AAP1": [(0.7, 0.7, 0.35, 0.0286), (0.6, 0.6, 0.3, 0.0180), (0.5, 0.5, 0.25, 0.0104)],
     "AAP2": [(1.258, 0.34, 0.17, 0.0121), (5.686, 0.29, 0.145, 0.0398),
@@ -235,7 +235,7 @@ def endpoint(arm: Arm, q):
 
 
 class PVP(NamedTuple):
-    """Planar virtual Pendubot of links m, m+1 (paper eqs. 6-13; METHOD.md §4)."""
+    """Planar virtual Pendubot of links m, m+1 (paper eqs. 6-13; docs/method.md §4)."""
 
     b1: jnp.ndarray
     b2: jnp.ndarray

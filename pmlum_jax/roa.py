@@ -197,7 +197,7 @@ def initial_angle_map(preset="AAP1", angles=(2, 3), grid_a=None, grid_b=None, et
     """Outcome of the full two-stage run over two initial joint angles ``q0_i``, ``q0_j``.
 
     The other initial angles, the velocities, gains and disturbance are the paper case's
-    (``case``; METHOD.md §5); ``angles`` are 1-based joints; grids default to 41 angles over
+    (``case``; docs/method.md §5); ``angles`` are 1-based joints; grids default to 41 angles over
     (-pi, pi]. Stage 1 runs first and the switch needs S_1 = S_a and S_b (eq. 45), so there
     is no analytic admissible mask: ``admissible`` is "switched to stage 2" (``t_switch``
     finite). Other columns as in :func:`roa_map`.

@@ -73,7 +73,7 @@ def one_cycle(eta2, q20, v0, eta1=0.5, dt=1e-3):
 def test_one_cycle_matches_nilpotent_prediction_for_small_amplitude():
     """Small A and small PL travel (q20 near q2d): eq. 27 holds to 0.2 %, eq. 36 to 1 %.
     At eta2 = 0.5 (A about 20 times larger) the position step is only 0.75 of v0 T: the
-    velocity changes within the cycle, which eq. 41 ignores (METHOD.md §6); eq. 36 still
+    velocity changes within the cycle, which eq. 41 ignores (docs/method.md §6); eq. 36 still
     holds to 1 %. Measured with dt = 1 ms; the result is dt-independent to 1e-4."""
     A, dq, dv = one_cycle([0.999, 0.5], q20=-1.84, v0=-0.002)
     assert A[0] < 0.02 and A[1] > 0.3

@@ -89,6 +89,6 @@ def test_two_links_reduce_to_closed_form_pendubot():
 
 
 def test_endpoint_reproduces_paper_targets():
-    """METHOD.md §5: the paper's q_d of AAP1 and AAAP1 reach their stated targets."""
+    """docs/method.md §5: the paper's q_d of AAP1 and AAAP1 reach their stated targets."""
     np.testing.assert_allclose(pj.endpoint(pj.preset("AAP1"), jnp.array([1.4290, -1.0792, -1.8458])), [0.4, 0.7], atol=1e-4)
     np.testing.assert_allclose(pj.endpoint(pj.preset("aaap1"), jnp.array([2.4211, -0.8940, -1.9017, 0.5462])), [1.0, 1.5], atol=2e-4)
