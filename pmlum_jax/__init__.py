@@ -26,7 +26,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 from .cases import paper_case as paper_case  # noqa: E402
-from .controllers import ControlParams as ControlParams  # noqa: E402
+from .params import ControlParams as ControlParams  # noqa: E402
 from .controllers import s_a as s_a  # noqa: E402
 from .controllers import s_b as s_b  # noqa: E402
 from .controllers import steering_amplitude as steering_amplitude  # noqa: E402

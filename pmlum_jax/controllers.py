@@ -13,45 +13,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from .model import Arm, mass_bias_terms, pvp_params
+from .params import ControlParams
 from .trig import sincos
 
-STAGE1, STEER, DONE = 0, 1, 2
-
-
-class ControlParams(NamedTuple):
-    """Controller parameters of one trajectory (all arrays, so a sweep can vary them).
-
-    P, D: stage-1 gains, shape (m,) (eq. 16). eta1, eta2: convergence coefficients in [0, 1)
-    (eqs. 39-43). e1, e2: S_a thresholds (eq. 21). tol_q, tol_v: convergence tolerances.
-    sb_margin: fraction of the way from the quadrant edge to q_d the PL must be before the
-    stage-1 switch (0 = the paper's literal S_b). A_max: cap on the steering amplitude
-    (inf = none). link_m_feedback: PD feedback of link m around its planned path in stage 2
-    (0 = the paper's open loop). period_correction: 1 uses the mean of the start and
-    predicted end velocity in eq. 41 (0 = the paper's eq. 41).
-    """
-
-    P: jnp.ndarray
-    D: jnp.ndarray
-    eta1: jnp.ndarray
-    eta2: jnp.ndarray
-    e1: jnp.ndarray
-    e2: jnp.ndarray
-    tol_q: jnp.ndarray
-    tol_v: jnp.ndarray
-    sb_margin: jnp.ndarray
-    A_max: jnp.ndarray
-    link_m_feedback: jnp.ndarray
-    period_correction: jnp.ndarray
+STAGE1, STEER, DONE, APPROACH = 0, 1, 2, 3
+APPROACH_SIN_MIN = 0.25  # floor on |sin 2q| in the approach amplitude (docs/method.md §7.2)
 
 
 class SteerState(NamedTuple):
     """Discrete controller state held in the scan carry between steps."""
 
-    mode: jnp.ndarray  # STAGE1, STEER or DONE
-    t_c: jnp.ndarray  # start time of the current steering cycle
-    T: jnp.ndarray  # its period (eq. 41)
-    A: jnp.ndarray  # its amplitude (eq. 43)
-    n_cycles: jnp.ndarray  # cycles started so far
+    mode: jnp.ndarray  # STAGE1, STEER, DONE or APPROACH
+    t_c: jnp.ndarray  # start time of the current cycle (steering or approach)
+    T: jnp.ndarray  # its period (eq. 41, or approach_T)
+    A: jnp.ndarray  # its amplitude (eq. 43, or the approach amplitude of §7.2)
+    n_cycles: jnp.ndarray  # steering cycles started so far
+    n_approach: jnp.ndarray  # approach cycles started so far
 
 
 def wrap(a):
@@ -167,48 +144,148 @@ def steering_input(A, T, s, s_piece=None):
 def active_accel(cp: ControlParams, st: SteerState, t, q, qd, q_d, t_piece=None):
     """Active accelerations commanded in mode ``st.mode``: a list of m scalars.
 
-    STAGE1 and DONE: eq. 16 on all active links. STEER: links 0..m-2 held by eq. 16, link
-    m-1 follows ``u(t)`` (eq. 33), plus PD feedback around its planned path when
-    ``link_m_feedback``. ``t_piece``: see :func:`steering_input`.
+    STAGE1 and DONE: eq. 16 on all active links. STEER and APPROACH: links 0..m-2 held by
+    eq. 16, link m-1 follows ``u(t)`` (eq. 33), plus PD feedback around its planned path
+    when ``link_m_feedback``. ``t_piece``: see :func:`steering_input`.
     """
     v = stage1_accel(cp, q, qd, q_d)
     t_piece = t if t_piece is None else t_piece
     u, u1, u2 = steering_input(st.A, st.T, t - st.t_c, t_piece - st.t_c)
     fb = cp.link_m_feedback * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
     m = q.shape[0] - 1
-    return [v[j] for j in range(m - 1)] + [jnp.where(st.mode == STEER, u + fb, v[m - 1])]
+    cycling = (st.mode == STEER) | (st.mode == APPROACH)
+    return [v[j] for j in range(m - 1)] + [jnp.where(cycling, u + fb, v[m - 1])]
+
+
+def _even_steps(T, dt):
+    """``T`` rounded to a whole, even number of steps ``dt`` (at least two).
+
+    The jumps of ``u`` at ``T/2`` and ``T`` then fall on step boundaries and RK4 keeps its
+    order.
+    """
+    return 2 * dt * jnp.maximum(1.0, jnp.round(T / (2 * dt)))
 
 
 def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt):
     """State of a new steering cycle measured at ``(q, qd)`` (Algorithm 2).
 
-    The period is rounded to a whole, even number of steps ``dt`` (at least two) so that the
-    jumps of ``u`` at ``T/2`` and ``T`` fall on step boundaries and RK4 keeps its order; the
-    amplitude is computed from the rounded period.
+    The period (eq. 41) is rounded by :func:`_even_steps`; the amplitude (eq. 43) is computed
+    from the rounded period.
     """
     q20, v0 = wrap(q[-1]), qd[-1]
-    T = steering_period(cp, q20, v0, q_d[-1])
-    T = 2 * dt * jnp.maximum(1.0, jnp.round(T / (2 * dt)))
+    T = _even_steps(steering_period(cp, q20, v0, q_d[-1]), dt)
     A = steering_amplitude(cp, pvp_params(arm).N, T, q20, v0)
-    return SteerState(jnp.full_like(st.mode, STEER), t, T, A, st.n_cycles + 1)
+    return st._replace(mode=jnp.full_like(st.mode, STEER), t_c=t, T=T, A=A, n_cycles=st.n_cycles + 1)
+
+
+def _to_quadrant_edge(q, direction):
+    """Distance from ``q`` to the next multiple of pi/2 in ``direction`` (+1 or -1)."""
+    quarter = jnp.pi / 2
+    return jnp.where(direction > 0, jnp.ceil(q / quarter) * quarter - q, q - jnp.floor(q / quarter) * quarter)
+
+
+def approach_period(cp: ControlParams, v):
+    """Period of an approach cycle: ``approach_T``, shortened so that the PL moves at most
+    pi/4 during it (eq. 36 holds for a PL that stays in one quadrant)."""
+    return jnp.minimum(cp.approach_T, (jnp.pi / 4) / jnp.maximum(jnp.abs(v), 1e-12))
+
+
+def approach_push(cp: ControlParams, q2, v, q2d):
+    """Whether to run an approach cycle now, and the velocity change it aims for (§7.2).
+
+    ``E`` is the S_b entry edge (+-pi/2) and ``d`` the direction S_b needs (from E toward
+    q2d); moving along ``d`` the PL reaches E from anywhere. A cycle can change the velocity
+    only in the direction ``sigma = sign(sin 2q)`` (eq. 36). Where ``sigma = d`` ("feeder"
+    quadrants) a cycle speeds the PL along ``d`` up to ``approach_v``, or brakes and
+    reverses it. Where ``sigma = -d`` (q2d's quadrant and its opposite) a cycle brakes a PL
+    moving along ``d`` faster than ``2 approach_v`` to ``approach_v``; a slower one coasts if
+    it reaches the next quadrant within ``approach_wait`` or moves at ``approach_v / 2`` at
+    least (inside the S_b strip: if it reaches q2d within ``approach_wait``), else it is
+    pushed along ``-d`` into the feeder quadrant behind it, like a PL at rest or moving
+    along ``-d`` slower than ``approach_v``. A cycle starts only with room for it in the
+    quadrant. Returns ``(push, dv)``.
+    """
+    q2, q2d = wrap(q2), wrap(q2d)
+    E = jnp.where(q2d >= 0, jnp.pi / 2, -jnp.pi / 2)
+    d = jnp.where(q2d >= E, 1.0, -1.0)
+    vd, va = v * d, cp.approach_v
+    feeder = jnp.where(sincos(2 * q2)[0] >= 0, 1.0, -1.0) == d
+    fast = vd > 2 * va
+    coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
+    coast_on = (vd >= va / 2) | (_to_quadrant_edge(q2, d) <= cp.approach_wait * vd)
+    forward = jnp.where(feeder, vd < va, fast)  # aim at +approach_v along d
+    backward = ~feeder & ~fast & jnp.where(vd > 0, ~jnp.where(s_b(q2, v, q2d), coast_q2d, coast_on), -vd < va)
+    room = (v == 0) | (_to_quadrant_edge(q2, jnp.sign(v)) >= jnp.abs(v) * approach_period(cp, v))
+    return (forward | backward) & room, jnp.where(forward, d, -d) * va - v
+
+
+def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, dv, dt):
+    """State of an approach cycle that changes the PL velocity by about ``dv`` (§7.2).
+
+    Period :func:`approach_period` (rounded by :func:`_even_steps`); amplitude from eq. 36
+    solved for A, with ``|sin 2q|`` floored at :data:`APPROACH_SIN_MIN` so that A stays
+    bounded near the quadrant edges, and capped at ``A_max``.
+    """
+    T = _even_steps(approach_period(cp, qd[-1]), dt)
+    s2 = jnp.maximum(jnp.abs(sincos(2 * wrap(q[-1]))[0]), APPROACH_SIN_MIN)
+    A = 8 * jnp.pi / (pvp_params(arm).N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2))
+    return st._replace(mode=jnp.full_like(st.mode, APPROACH), t_c=t, T=T, A=jnp.minimum(A, cp.A_max),
+                       n_approach=st.n_approach + 1)
 
 
 def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt):
-    """Switching logic at a step boundary (S_1 = S_a and S_b; Algorithm 2).
+    """Switching logic at a step boundary (S_1 = S_a and S_b; Algorithm 2; §7.1-7.2).
 
-    STAGE1 -> STEER when S_a holds and S_b holds with the margin. At the end of a cycle the PL
-    is re-measured: at ``q_d`` and at rest within tolerance -> DONE; S_b holds -> next cycle;
-    otherwise back to STAGE1, which holds the links and waits for the PL to re-enter S_b.
-    A PL that drifts out of tolerance in DONE (no friction holds it) also goes back to STAGE1.
+    STAGE1 -> STEER when S_a holds and S_b holds with the margin (and, with ``approach``,
+    the PL reaches q2d within ``approach_wait`` at a speed of at most ``2 approach_v``);
+    STAGE1 -> APPROACH when S_a
+    holds, S_1 does not and :func:`approach_push` asks for a cycle. At the end of a steering
+    cycle the PL is re-measured: at rest at q2d (``stop_q``, ``stop_v``) -> DONE; S_b holds
+    -> next cycle; otherwise back to STAGE1 (links held). An approach cycle always ends in
+    STAGE1. In DONE the links are held; a PL that drifts more than half the tolerance from
+    q2d is steered again (a cycle if S_b holds, else STAGE1).
     """
     q2d = q_d[-1]
-    switch = (st.mode == STAGE1) & s_a(cp, q, qd, q_d) & s_b(q[-1], qd[-1], q2d, cp.sb_margin)
-    cycle_end = (st.mode == STEER) & (t - st.t_c >= st.T - 1e-6 * dt)
-    pl_done = (jnp.abs(wrap(q[-1] - q2d)) <= cp.tol_q) & (jnp.abs(qd[-1]) <= cp.tol_v)
-    again = cycle_end & ~pl_done & s_b(q[-1], qd[-1], q2d)
-    new = start_cycle(arm, cp, st, t, q, qd, q_d, dt)
-    st = SteerState(*(jnp.where(switch | again, a, b) for a, b in zip(new, st)))
-    drifted = (st.mode == DONE) & ~pl_done
-    mode = jnp.where(cycle_end & pl_done, DONE,
-                     jnp.where((cycle_end & ~again & ~pl_done) | drifted, STAGE1, st.mode))
-    return st._replace(mode=mode)
+    e, v = wrap(q[-1] - q2d), qd[-1]
+    sa = s_a(cp, q, qd, q_d)
+    sb = s_b(q[-1], v, q2d)
+    approach_on = cp.approach > 0
+    unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > 2 * cp.approach_v)
+    switch = (st.mode == STAGE1) & sa & s_b(q[-1], v, q2d, cp.sb_margin) & ~(approach_on & unfit)
+    push, dv = approach_push(cp, q[-1], v, q2d)
+    approach = (st.mode == STAGE1) & sa & ~switch & approach_on & push
+    cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
+    steer_end = cycle_end & (st.mode == STEER)
+    at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
+    drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
+    steer = switch | (steer_end & ~at_rest & sb) | (drifted & sb)
+    new = SteerState(*(jnp.where(steer, a, jnp.where(approach, b, c)) for a, b, c in zip(
+        start_cycle(arm, cp, st, t, q, qd, q_d, dt), approach_cycle(arm, cp, st, t, q, qd, dv, dt), st)))
+    to_stage1 = (steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb)
+    mode = jnp.where(steer_end & at_rest, DONE, jnp.where(to_stage1, STAGE1, new.mode))
+    return new._replace(mode=mode)
+
+
+def schur_active(M):
+    """``S = M_aa - M_ap M_pa / M_pp`` (nested lists): the active inertia under PFL.
+
+    With the passive joint free, a torque ``z`` on the active joints changes their
+    accelerations by ``S^{-1} z`` (§7.3).
+    """
+    m = len(M) - 1
+    return [[M[i][j] - M[i][m] * M[m][j] / M[m][m] for j in range(m)] for i in range(m)]
+
+
+def observer_update(cp: ControlParams, d_hat, S, qd_a0, qd_a1, v0, v1, dt):
+    """Disturbance-observer estimate after one step (§7.3), shape (m,).
+
+    Over a step the active velocities changed by ``qd_a1 - qd_a0`` where the law asked for
+    the mean of ``v0`` and ``v1`` (trapezoid, O(dt^2)); ``S`` times the difference is the
+    torque the estimate still misses. The estimate moves toward it with time constant
+    ``dob_tau`` (0: off, the estimate stays exactly 0).
+    """
+    miss = (qd_a1 - qd_a0) / dt - (v0 + v1) / 2
+    m = miss.shape[0]
+    torque = jnp.stack([sum(S[i][j] * miss[j] for j in range(m)) for i in range(m)])
+    gain = jnp.minimum(dt / jnp.where(cp.dob_tau > 0, cp.dob_tau, 1.0), 1.0)
+    return jnp.where(cp.dob_tau > 0, d_hat + gain * torque, d_hat)

@@ -18,7 +18,9 @@ import numpy as np
 
 from . import controllers as C
 from .integrator import rk4_step
+from .errors import UserError
 from .model import Arm, endpoint, mass_bias_terms, relative_trig, solve_terms
+from .params import resolve
 
 STATUSES = ("converged", "not_switched", "steering_failed", "timeout", "diverged")
 QD_DIVERGED = 1e3  # |qd| [rad/s] beyond which a trajectory is declared diverged
@@ -53,12 +55,17 @@ class Carry(NamedTuple):
     steer: C.SteerState
     t1: jnp.ndarray
     t_switch: jnp.ndarray
-    t_converged: jnp.ndarray
+    t_first_entry: jnp.ndarray  # first entry into the tolerance box
+    t_converged: jnp.ndarray  # start of the current stay in the box (NaN outside it)
     max_abs_tau: jnp.ndarray
     A_first: jnp.ndarray
     T_first: jnp.ndarray
     pl_cycle1: jnp.ndarray  # PL (angle, velocity) at the end of the first cycle
     diverged: jnp.ndarray
+    d_hat: jnp.ndarray  # disturbance-observer estimate on the active joints (m,), N m
+    qd_prev: jnp.ndarray  # active velocities at the previous step start (m,)
+    v_prev: jnp.ndarray  # active accelerations commanded there (m,)
+    S_prev: jnp.ndarray  # the active inertia there (m, m), controllers.schur_active
 
 
 def materialize(tree, token):
@@ -75,8 +82,13 @@ def materialize(tree, token):
     return jax.lax.cond(token > 0, lambda x: x, lambda x: jax.tree.map(lambda a: a + a, x), tree)
 
 
-def _dynamics(t, x, scn: Scenario, st: C.SteerState, t_mid, token=None):
-    """Closed-loop accelerations and the active torques at one state: ``(qdd, tau_a)``."""
+def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token=None):
+    """Closed loop at one state: ``(qdd, tau_a, v, M_ctrl)``.
+
+    ``v`` are the commanded active accelerations, ``tau_a`` the PFL torques that realise them
+    on the controller's model minus the observer's estimate ``d_hat`` (§7.3), ``M_ctrl`` the
+    controller's mass matrix (nested lists).
+    """
     q, qd = x
     v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
@@ -85,15 +97,19 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, t_mid, token=None):
     M, H = materialize(mass_bias_terms(scn.arm, q, qd, trig), token)
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque
-        # gives the active joints exactly v; the disturbance adds M^-1 d.
+        # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat).
+        M_ctrl = M
         tau_a, qdd_p = C.pfl(M, H, v)
-        extra = solve_terms(M, [d[i] for i in range(n)])
+        tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
+        extra = solve_terms(M, [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]])
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
-        tau_a, _ = C.pfl(*materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig), token), v)
+        M_ctrl, H_ctrl = materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig), token)
+        tau_a, _ = C.pfl(M_ctrl, H_ctrl, v)
+        tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         rhs = materialize([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]], token)
         qdd = jnp.stack(solve_terms(M, rhs))
-    return materialize(qdd, token), tau_a
+    return materialize(qdd, token), tau_a, v, M_ctrl
 
 
 def _vector_field(t, x, *args):
@@ -120,24 +136,30 @@ def _first(t_old, cond, t):
     return jnp.where(jnp.isnan(t_old) & cond, t, t_old)
 
 
-def _state_events(scn: Scenario, c: "Carry", t):
-    """``(bad, t1, t_converged)`` after checking the state of ``c`` at time ``t``."""
+def _state_events(scn: Scenario, c: "Carry", t) -> "Carry":
+    """``c`` with the events of its state at time ``t``: divergence, t1, entry into and
+    exit from the tolerance box (``t_converged`` is the start of the current stay)."""
     bad = _is_bad(c)
-    t1 = _first(c.t1, C.s_a(scn.ctrl, c.q, c.qd, scn.q_d) & ~bad, t)
-    return bad, t1, _first(c.t_converged, _at_target(scn, c.q, c.qd) & ~bad, t)
+    inside = _at_target(scn, c.q, c.qd) & ~bad
+    return c._replace(diverged=bad, t1=_first(c.t1, C.s_a(scn.ctrl, c.q, c.qd, scn.q_d) & ~bad, t),
+                      t_first_entry=_first(c.t_first_entry, inside, t),
+                      t_converged=jnp.where(inside, _first(c.t_converged, inside, t), jnp.nan))
 
 
 def _init(scn: Scenario) -> Carry:
     nan = jnp.full_like(scn.dt, jnp.nan)
     zero_i = jnp.zeros((), jnp.int32)
-    st = C.SteerState(zero_i, nan, nan, nan, zero_i)
+    st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i)
     started = C.start_cycle(controller_arm(scn), scn.ctrl, st, jnp.zeros_like(scn.dt), scn.q0, scn.qd0,
                             scn.q_d, scn.dt)
     steer = (scn.steer_start > 0) & C.s_b(scn.q0[-1], scn.qd0[-1], scn.q_d[-1])
     st = C.SteerState(*(jnp.where(steer, a, b) for a, b in zip(started, st)))
     t_sw = jnp.where(steer, 0.0, nan)
-    return Carry(scn.q0, scn.qd0, st, nan, t_sw, nan, jnp.zeros_like(scn.dt), st.A, st.T,
-                 jnp.full(2, nan, scn.dt.dtype), jnp.zeros((), bool))
+    m = scn.q0.shape[0] - 1
+    zeros = jnp.zeros(m, scn.dt.dtype)
+    return Carry(scn.q0, scn.qd0, st, nan, t_sw, nan, nan, jnp.zeros_like(scn.dt), st.A, st.T,
+                 jnp.full(2, nan, scn.dt.dtype), jnp.zeros((), bool), zeros, zeros, zeros,
+                 jnp.zeros((m, m), scn.dt.dtype))
 
 
 def _step(scn: Scenario, record: bool, token, c: Carry, k):
@@ -149,7 +171,13 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     """
     dt, cp = scn.dt, scn.ctrl
     t = k * dt
-    bad, t1, t_converged = _state_events(scn, c, t)
+    ev = _state_events(scn, c, t)
+    bad = ev.diverged
+    # the observer compares the last step's change of velocity with what its law asked for
+    v_end = jnp.stack(C.active_accel(cp, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2))
+    m = v_end.shape[0]
+    d_hat = jnp.where(k > 0, C.observer_update(cp, c.d_hat, [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
+                                               c.qd_prev, c.qd[:m], c.v_prev, v_end, dt), c.d_hat)
     st = materialize(C.update_mode(controller_arm(scn), cp, c.steer, t, c.q, c.qd, scn.q_d, dt), token)
     switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
     # End of the first cycle: the PL coasts (u = 0) for the part of the step past T.
@@ -158,19 +186,18 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
     t_mid = t + dt / 2
     # the first RK4 stage is the state at the step start: it also gives the applied torque
-    qdd, tau_a = _dynamics(t, (c.q, c.qd), scn, st, t_mid, token)
+    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), scn, st, d_hat, t_mid, token)
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
-    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, t_mid, token, k1=(c.qd, qdd))
-    new = Carry(
-        jnp.where(bad, c.q, q), jnp.where(bad, c.qd, qd), st,  # a diverged row is frozen
-        t1=t1,
+    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, k1=(c.qd, qdd))
+    new = ev._replace(
+        q=jnp.where(bad, c.q, q), qd=jnp.where(bad, c.qd, qd), steer=st,  # a diverged row is frozen
         t_switch=_first(c.t_switch, switched, t),
-        t_converged=t_converged,
         max_abs_tau=jnp.maximum(c.max_abs_tau, jnp.where(bad, 0.0, jnp.max(jnp.abs(tau)))),
         A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
         T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
-        diverged=bad,
+        d_hat=d_hat, qd_prev=c.qd[:m], v_prev=jnp.stack(v),
+        S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]),
     )
     out = (new.q, new.qd, tau, st.mode) if record else None
     return new, out
@@ -178,27 +205,28 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
 
 def _final(scn: Scenario, c: Carry, n_steps: int) -> Carry:
     """Apply the event checks of :func:`_step` to the final state (at ``t = n_steps dt``)."""
-    bad, t1, t_converged = _state_events(scn, c, n_steps * scn.dt)
-    return c._replace(t1=t1, t_converged=t_converged, diverged=bad)
+    return _state_events(scn, c, n_steps * scn.dt)
 
 
 def metrics(scn: Scenario, c: Carry) -> dict:
     """Per-trajectory metrics from the final carry (all arrays; vmappable).
 
-    status: converged (``t_converged`` is finite and the final state is within tolerance),
-    not_switched (never reached S_1), timeout (still steering at the end), steering_failed
-    (switched, but S_b was lost and the PL was not brought back), diverged (non-finite state
-    or ``|qd| >= 1e3`` rad/s; the row is frozen at its last finite state).
+    status: converged (every joint inside the tolerance box at every step from
+    ``t_converged`` to the horizon), not_switched (never reached S_1), timeout (still
+    steering at the end), steering_failed (switched, but not in the box at the end and not
+    steering), diverged (non-finite state or ``|qd| >= 1e3`` rad/s; the row is frozen at its
+    last finite state). ``t_converged`` is the start of the final, uninterrupted stay in the
+    box (NaN unless converged); ``t_first_entry`` the first entry, which may be followed by
+    an exit.
     """
     err = C.wrap(c.q - scn.q_d)
     target_xy = endpoint(controller_arm(scn), scn.q_d)
     ep_err = jnp.linalg.norm(endpoint(scn.arm, c.q) - target_xy)
     status = jnp.select(
-        [c.diverged, ~jnp.isnan(c.t_converged) & _at_target(scn, c.q, c.qd), jnp.isnan(c.t_switch),
-         c.steer.mode == C.STEER],
+        [c.diverged, ~jnp.isnan(c.t_converged), jnp.isnan(c.t_switch), c.steer.mode == C.STEER],
         [4, 0, 1, 3], default=2)
-    return dict(t1=c.t1, t_switch=c.t_switch, n_cycles=c.steer.n_cycles,
-                t_converged=c.t_converged, final_q_error=jnp.abs(err),
+    return dict(t1=c.t1, t_switch=c.t_switch, n_cycles=c.steer.n_cycles, n_approach=c.steer.n_approach,
+                t_first_entry=c.t_first_entry, t_converged=c.t_converged, final_q_error=jnp.abs(err),
                 final_endpoint_error=ep_err, max_abs_tau=c.max_abs_tau,
                 A_first=c.A_first, T_first=c.T_first, q_pl_cycle1=c.pl_cycle1[0],
                 v_pl_cycle1=c.pl_cycle1[1], status=status)
@@ -240,85 +268,78 @@ def stack(scenarios):
 
 
 def n_steps_for(t_final: float, dt: float) -> int:
-    """Static step count for a horizon, rounded to the nearest step (at least one)."""
+    """Static step count of a horizon; refuses one that is not a whole number of steps."""
     t_final, dt = float(t_final), float(dt)
-    if not (np.isfinite(t_final) and np.isfinite(dt) and dt > 0 and t_final >= dt):
-        raise ValueError(f"'t_final' must be finite and >= dt = {dt:g} s, got {t_final:g}")
-    return int(round(t_final / dt))
+    if not (np.isfinite(dt) and dt > 0):
+        raise UserError(f"'dt' must be a finite number > 0 s, got {dt:g}")
+    if not (np.isfinite(t_final) and t_final >= dt):
+        raise UserError(f"'t_final' must be finite and >= dt = {dt:g} s, got {t_final:g}")
+    n = int(round(t_final / dt))
+    if abs(n * dt - t_final) > 1e-9 * max(t_final, 1.0):
+        lo, hi = int(t_final // dt), int(t_final // dt) + 1
+        raise UserError(f"'t_final' = {t_final:g} s is not a whole number of steps of dt = {dt:g} s; "
+                        f"use {lo * dt:.10g} or {hi * dt:.10g}")
+    return n
 
 
-def _vector(name, value, n, *, positive=False, finite=True):
+def _vector(name, value, n):
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"'{name}' must be numbers, got {value!r}") from None
+        raise UserError(f"'{name}' must be numbers, got {value!r}") from None
     if a.size == 1:  # one value for every entry
         a = np.full(n, float(a.ravel()[0]))
     if a.shape != (n,):
-        raise ValueError(f"'{name}' must have {n} entries, got {a.size}")
-    if finite and not np.all(np.isfinite(a)):
-        raise ValueError(f"'{name}' must be finite, got {a.tolist()}")
-    if positive and np.any(a <= 0):
-        raise ValueError(f"'{name}' must be > 0, got {a.tolist()}")
+        raise UserError(f"'{name}' must have {n} entries (one per joint), got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise UserError(f"'{name}' must be finite, got {a.tolist()}")
     return a
 
 
-def _scalar(name, value, lo=None, hi=None, lo_open=False, hi_open=False, allow_inf=False):
+def _scalar(name, value, *, positive=False):
+    """A finite number, ``> 0`` if ``positive`` else ``>= 0``."""
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"'{name}' must be a number, got {value!r}") from None
-    if np.isnan(v) or (np.isinf(v) and not allow_inf):
-        raise ValueError(f"'{name}' must be finite, got {v}")
-    bad_lo = lo is not None and (v <= lo if lo_open else v < lo)
-    bad_hi = hi is not None and (v >= hi if hi_open else v > hi)
-    if bad_lo or bad_hi:
-        rng = f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
-        raise ValueError(f"'{name}' must be in {rng}, got {v}")
+        raise UserError(f"'{name}' must be a number, got {value!r}") from None
+    if not np.isfinite(v) or (v <= 0 if positive else v < 0):
+        raise UserError(f"'{name}' must be a finite number {'>' if positive else '>='} 0, got {v:g}")
     return v
 
 
-def control_params(m: int, *, P=1.0, D=1.8, eta1=0.5, eta2=0.5, e1=1e-4, e2=1e-4,
-                   tol_q=1e-3, tol_v=1e-3, sb_margin=0.0, A_max=np.inf,
-                   link_m_feedback=False, period_correction=False) -> C.ControlParams:
-    """Validated :class:`ControlParams` for ``m`` active links (scalars broadcast to P, D)."""
-    return C.ControlParams(
-        P=jnp.asarray(_vector("P", P, m, positive=True)),
-        D=jnp.asarray(_vector("D", D, m, positive=True)),
-        eta1=jnp.asarray(_scalar("eta1", eta1, 0, 1, hi_open=True)),
-        eta2=jnp.asarray(_scalar("eta2", eta2, 0, 1, hi_open=True)),
-        e1=jnp.asarray(_scalar("e1", e1, 0, lo_open=True)),
-        e2=jnp.asarray(_scalar("e2", e2, 0, lo_open=True)),
-        tol_q=jnp.asarray(_scalar("tol_q", tol_q, 0, lo_open=True)),
-        tol_v=jnp.asarray(_scalar("tol_v", tol_v, 0, lo_open=True)),
-        sb_margin=jnp.asarray(_scalar("sb_margin", sb_margin, 0, 1, hi_open=True)),
-        A_max=jnp.asarray(_scalar("A_max", A_max, 0, lo_open=True, allow_inf=True)),
-        link_m_feedback=jnp.asarray(float(bool(link_m_feedback))),
-        period_correction=jnp.asarray(float(bool(period_correction))),
-    )
+def control_params(m: int, profile: str = "paper", **given) -> C.ControlParams:
+    """Validated :class:`ControlParams` for ``m`` active links.
+
+    ``profile``: ``paper`` (the literal method, the default) or ``robust`` (every remedy on,
+    docs/method.md §7.4); ``given``: any parameter of :data:`pmlum_jax.params.CONTROL`,
+    overriding the profile (``None`` keeps the profile's value). Raises :class:`UserError`
+    naming the field and the accepted values.
+    """
+    return C.ControlParams(**{k: jnp.asarray(v) for k, v in resolve(m, profile, **given).items()})
 
 
 def make_scenario(arm: Arm, q0, q_d, *, qd0=None, arm_plant: Arm | None = None, dist=0.0,
-                  dist_t0=0.0, dt=1e-3, steer_start=False, dtype=None, **ctrl) -> Scenario:
-    """Validated :class:`Scenario`; ``ctrl`` are the keywords of :func:`control_params`.
+                  dist_t0=0.0, dt=1e-3, steer_start=False, dtype=None, profile="paper",
+                  **ctrl) -> Scenario:
+    """Validated :class:`Scenario`; ``profile`` and ``ctrl`` as in :func:`control_params`.
 
     ``arm`` is the controller's model and, unless ``arm_plant`` is given, the plant too.
     ``dtype`` (e.g. ``jnp.float32``) casts every floating leaf; the default is float64.
-    Raises ``ValueError`` naming the offending field.
+    Raises :class:`UserError` (a ``ValueError``) naming the offending field.
     """
     n = int(arm.m.shape[-1])
     plant = arm if arm_plant is None else arm_plant
     if int(plant.m.shape[-1]) != n:
-        raise ValueError(f"'arm_plant' has {plant.m.shape[-1]} links, expected {n}")
+        raise UserError(f"'arm_plant' has {plant.m.shape[-1]} links, expected {n}")
     scn = Scenario(
         arm=plant, arm_ctrl=None if arm_plant is None else arm,
         q0=jnp.asarray(_vector("q0", q0, n)),
         qd0=jnp.asarray(_vector("qd0", 0.0 if qd0 is None else qd0, n)),
         q_d=jnp.asarray(_vector("q_d", q_d, n)),
-        ctrl=control_params(n - 1, **ctrl),
+        ctrl=control_params(n - 1, profile, **ctrl),
         dist=jnp.asarray(_vector("dist", dist, n)),
-        dist_t0=jnp.asarray(_scalar("dist_t0", dist_t0, 0)),
-        dt=jnp.asarray(_scalar("dt", dt, 0, lo_open=True)),
+        dist_t0=jnp.asarray(_scalar("dist_t0", dist_t0)),
+        dt=jnp.asarray(_scalar("dt", dt, positive=True)),
         steer_start=jnp.asarray(float(bool(steer_start))),
     )
     return cast(scn, dtype) if dtype is not None else scn

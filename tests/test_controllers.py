@@ -98,15 +98,20 @@ def test_s_b_regions_and_margin():
     assert not C.s_b(0.4, -0.1, 0.5) and not C.s_b(2.6, 0.1, 2.5)
 
 
-def test_hybrid_controller_steers_ideal_pvp_with_feedback():
-    """From the ideal PVP start the PL error shrinks over the cycles to the tolerance."""
+def test_hybrid_controller_steers_ideal_pvp_to_rest_and_holds():
+    """From the ideal PVP start the cycles go on until the PL is at rest at q2d (stop_q,
+    stop_v), then stop; the run stays in the tolerance box from t_converged to the horizon."""
     arm = pj.preset("AAP1")
     scn = pj.make_scenario(arm, [QD_AAP1[0], QD_AAP1[1], -1.7], QD_AAP1, qd0=[0, 0, -0.05],
                            steer_start=True, link_m_feedback=True, period_correction=True)
-    res = pj.simulate(scn, 60.0)
+    res = pj.simulate(scn, 150.0)
     m, tr = res.metrics, res.trajectory
-    assert m["t_switch"] == 0.0 and m["n_cycles"] > 3
-    assert np.isfinite(m["t_converged"])
+    assert m["t_switch"] == 0.0 and m["n_cycles"] > 3 and m["status"] == "converged"
     k = int(round(m["t_converged"] / 1e-3))
-    assert np.all(np.abs(tr["q"][k] - QD_AAP1) <= 1e-3) and np.all(np.abs(tr["qd"][k]) <= 1e-3)
-    assert tr["mode"][k + 2000] == C.DONE  # the cycles stopped once the PL was at rest at q2d
+    err = np.abs(tr["q"] - QD_AAP1).max(axis=1)
+    assert np.all(err[k:] <= 1e-3) and np.all(np.abs(tr["qd"][k:]).max(axis=1) <= 1e-3)
+    assert err[k - 1] > 1e-3 or np.abs(tr["qd"][k - 1]).max() > 1e-3  # the stay starts at k
+    done = np.flatnonzero(tr["mode"] == C.DONE)
+    assert done.size and np.all(tr["mode"][done[0]:] == C.DONE)  # stopped once, never resumed
+    j = done[0]
+    assert abs(tr["q"][j, -1] - QD_AAP1[-1]) <= 1e-6 and abs(tr["qd"][j, -1]) <= 1e-6

@@ -1,0 +1,182 @@
+"""One declaration per controller parameter, and the profiles (docs/method.md §6-7).
+
+Each :class:`Param` states a parameter once: name, default, bounds, unit, a one-line doc and
+its value under the ``robust`` profile. From this table come :class:`ControlParams` (the
+pytree the controllers read), the validation of the Python API (:func:`resolve`), the
+sweep schema (base keys and axes, range checks of whole columns by :func:`check_values`),
+the command-line flags and the README's option table (:func:`option_table`). Adding a
+controller option is one entry here plus the controller math.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .errors import UserError
+
+PROFILES = ("paper", "robust")
+
+
+class Param(NamedTuple):
+    """Declaration of one controller parameter.
+
+    kind: ``float`` (a scalar), ``gains`` (one value per active link; a scalar broadcasts)
+    or ``switch`` (off/on, stored as 0.0/1.0). ``lo``/``hi`` bound the value (``None``:
+    unbounded), open where ``lo_open``/``hi_open``; ``inf`` allowed only if ``allow_inf``.
+    ``robust``: the value under ``profile = "robust"`` (``None``: the default).
+    """
+
+    name: str
+    default: object
+    unit: str
+    doc: str
+    kind: str = "float"
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    allow_inf: bool = False
+    robust: object = None
+
+    @property
+    def flag(self) -> str:
+        """The command-line flag, e.g. ``--sb-margin`` (``--P``, ``--A-max`` keep their case)."""
+        return "--" + self.name.replace("_", "-")
+
+    def value(self, profile: str):
+        return self.default if profile == "paper" or self.robust is None else self.robust
+
+    def accepted(self) -> str:
+        """The accepted range in words, e.g. ``in [0, 1)`` or ``> 0``."""
+        if self.kind == "switch":
+            return "true or false"
+        if self.lo is not None and self.hi is not None:
+            return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {self.lo:g}" + (" (inf allowed)" if self.allow_inf else "")
+        return "finite"
+
+
+def _p(*args, **kw) -> Param:
+    return Param(*args, **kw)
+
+
+CONTROL = (
+    _p("P", 1.0, "1/s^2", "stage-1 stiffness gain(s), one value or one per active link (eq. 16)",
+       "gains", 0, lo_open=True),
+    _p("D", 1.8, "1/s", "stage-1 damping gain(s) (eq. 16)", "gains", 0, lo_open=True),
+    _p("eta1", 0.5, "", "PL angle convergence coefficient per cycle (eqs. 39, 41)", lo=0, hi=1, hi_open=True),
+    _p("eta2", 0.5, "", "PL velocity convergence coefficient per cycle (eqs. 40, 43)", lo=0, hi=1, hi_open=True),
+    _p("e1", 1e-4, "rad", "S_a angle threshold (eq. 21)", lo=0, lo_open=True),
+    _p("e2", 1e-4, "rad/s", "S_a velocity threshold (eq. 21)", lo=0, lo_open=True),
+    _p("tol_q", 1e-3, "rad", "success tolerance on every joint angle", lo=0, lo_open=True),
+    _p("tol_v", 1e-3, "rad/s", "success tolerance on every joint velocity", lo=0, lo_open=True),
+    _p("stop_q", 1e-6, "rad", "steering stops at a cycle end with the PL this close to q2d ... (§7.1)",
+       lo=0, lo_open=True),
+    _p("stop_v", 1e-6, "rad/s", "... and this slow: 'at rest' of Algorithm 2 (§7.1)", lo=0, lo_open=True),
+    _p("sb_margin", 0.0, "", "switch only this fraction of the way from the S_b edge to q2d (§6)",
+       lo=0, hi=1, hi_open=True, robust=0.5),
+    _p("A_max", float("inf"), "rad/s^2", "cap on every cycle's amplitude A (§6)", lo=0, lo_open=True,
+       allow_inf=True, robust=10.0),
+    _p("link_m_feedback", False, "", "PD feedback of link m around its planned path in stage 2 (§6)",
+       "switch", robust=True),
+    _p("period_correction", False, "", "eq. 41 with the mean (1 + eta2) v0 / 2 of the cycle's velocity (§6)",
+       "switch", robust=True),
+    _p("approach", False, "", "bring the PL into S_b with approach cycles of link m (§7.2)", "switch",
+       robust=True),
+    _p("approach_v", 0.05, "rad/s", "PL speed the approach cycles aim for (§7.2)", lo=0, lo_open=True),
+    _p("approach_T", 2.0, "s", "period of an approach cycle (§7.2)", lo=0, lo_open=True),
+    _p("approach_wait", 30.0, "s", "longest drift into S_b (or to q2d inside it) waited for (§7.2)",
+       lo=0, lo_open=True),
+    _p("dob_tau", 0.0, "s", "time constant of the disturbance observer on the active joints; 0 = off (§7.3)",
+       lo=0, robust=0.5),
+)
+BY_NAME = {p.name: p for p in CONTROL}
+SCALARS = tuple(p.name for p in CONTROL if p.kind != "gains")
+
+ControlParams = NamedTuple("ControlParams", [(p.name, object) for p in CONTROL])
+ControlParams.__doc__ = ("Controller parameters of one trajectory, all arrays so a sweep can vary them "
+                         "(declared in :data:`CONTROL`): " + ", ".join(p.name for p in CONTROL) + ".")
+
+
+def check_value(name: str, value, m: int | None = None) -> np.ndarray:
+    """``value`` of parameter ``name`` validated: a float array, shape (m,) for gains.
+
+    Raises :class:`UserError` naming the parameter and the accepted values.
+    """
+    p = BY_NAME[name]
+    if p.kind == "switch":
+        if isinstance(value, (bool, np.bool_)) or value in (0, 1):
+            return np.asarray(float(bool(value)))
+        raise UserError(f"'{name}' must be true or false, got {value!r}")
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise UserError(f"'{name}' must be a number{'s' if p.kind == 'gains' else ''}, got {value!r}") from None
+    if p.kind == "gains":
+        if a.size == 1:
+            a = np.full(m, float(a.ravel()[0]))
+        if a.shape != (m,):
+            raise UserError(f"'{name}' must have 1 or {m} entries (one per active link), got {a.size}")
+    elif a.ndim:
+        raise UserError(f"'{name}' must be one number, got {value!r}")
+    check_values(name, a)
+    return a
+
+
+def check_values(name: str, a) -> None:
+    """Range check of any array of values of parameter ``name`` (a sweep column included)."""
+    p = BY_NAME[name]
+    a = np.asarray(a, dtype=float)
+    if p.kind == "switch":
+        return
+    bad = np.isnan(a) | (np.isinf(a) & (not p.allow_inf or a < 0))
+    if p.lo is not None:
+        bad |= (a <= p.lo) if p.lo_open else (a < p.lo)
+    if p.hi is not None:
+        bad |= (a >= p.hi) if p.hi_open else (a > p.hi)
+    if np.any(bad):
+        got = a[bad].ravel()[0]
+        raise UserError(f"'{name}' must be {p.accepted()}, got {got:g}")
+
+
+def resolve(m: int, profile: str = "paper", **given) -> dict:
+    """Validated values of every parameter: the profile's, overridden by ``given``.
+
+    A remedy switch that ``profile`` turns on cannot be switched off (a contradiction:
+    choose ``profile = "paper"`` and switch remedies on one by one instead).
+    """
+    profile = check_profile(profile)
+    unknown = sorted(set(given) - set(BY_NAME))
+    if unknown:
+        raise UserError(f"unknown controller parameter '{unknown[0]}'; accepted: {', '.join(BY_NAME)}")
+    out = {}
+    for p in CONTROL:
+        value = given.get(p.name)
+        if value is None:
+            value = p.value(profile)
+        elif p.kind == "switch" and p.value(profile) and not value:
+            raise UserError(f"'{p.name}' = false contradicts profile '{profile}', which turns it on; "
+                            f"use profile 'paper' to pick remedies one by one")
+        out[p.name] = check_value(p.name, value, m)
+    return out
+
+
+def check_profile(profile) -> str:
+    if profile not in PROFILES:
+        raise UserError(f"unknown profile {profile!r}; accepted: {', '.join(PROFILES)}")
+    return profile
+
+
+def option_table() -> str:
+    """The README's option table, in Markdown, from :data:`CONTROL`."""
+    def fmt(v):
+        return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}"
+
+    rows = ["| option | unit | paper | robust | accepted | what it does |", "|---|---|---|---|---|---|"]
+    for p in CONTROL:
+        rows.append(f"| `{p.name}` | {p.unit or '-'} | {fmt(p.default)} | {fmt(p.value('robust'))} | "
+                    f"{p.accepted()} | {p.doc} |")
+    return "\n".join(rows)
