@@ -191,17 +191,3 @@ def run(quick: bool = False) -> tuple[pd.DataFrame, dict]:
     extra[f"peak RSS of a {mem_rows}-row sweep: MB"] = peak_memory_mb(mem_rows)
     extra["devices"] = [str(d) for d in jax.devices()]
     return df, extra
-
-
-def register_cli(sub):
-    p = sub.add_parser("bench", help="throughput of the closed loop against NumPy and SciPy baselines")
-    p.add_argument("--quick", action="store_true", help="small sizes (a smoke test, not a measurement)")
-    p.set_defaults(func=_cmd_bench)
-
-
-def _cmd_bench(a):
-    df, extra = run(quick=a.quick)
-    df = df.rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)", "compile_s": "compile s"})
-    print(df.to_markdown(index=False, floatfmt=".3g"))
-    for k, v in extra.items():
-        print(f"{k}: {v if not isinstance(v, float) else f'{v:.3g}'}")

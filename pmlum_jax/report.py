@@ -294,33 +294,3 @@ def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10) -> dict:
     md = report_markdown(df, axes, bins, images=[(t, name) for t, name, _ in figures])
     put("report.md").write_text(md)
     return paths
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def cmd_report(a):
-    """``pmlum report DIR [--out OUT]``: the robustness report of a sweep result folder."""
-    src = Path(a.dir)
-    if not src.is_dir():
-        raise ValueError(f"sweep result folder '{src}' does not exist")
-    if not any(src.rglob("*.parquet")):
-        raise ValueError(f"no parquet files in '{src}'")
-    from .sweep import load_results
-
-    df, manifest = load_results(src)
-    axes = list(manifest.get("axes", []))
-    paths = robustness_report(df, axes, Path(a.out) if a.out else src / "report", bins=a.bins)
-    k = int(status_counts(df)["count"].iloc[0])
-    print(f"{len(df)} trajectories, {k} converged; axes: {', '.join(axes) if axes else 'none'}")
-    print(f"wrote {len(paths)} files to {paths['report.md'].parent}")
-
-
-def register_cli(sub):
-    """Add ``pmlum report DIR [--out OUT] [--bins N]`` to the ``pmlum`` subparsers."""
-    p = sub.add_parser("report", help="Monte Carlo robustness report of a sweep result folder")
-    p.add_argument("dir", help="sweep result folder (parquet files and manifest)")
-    p.add_argument("--out", help="output folder (default: DIR/report)")
-    p.add_argument("--bins", type=int, default=10,
-                   help="axes with more distinct values are binned into this many bins (default 10)")
-    p.set_defaults(func=cmd_report)

@@ -33,6 +33,7 @@ import pandas as pd
 
 from . import __version__
 from .cases import PAPER, disturbance_vector, paper_case
+from .errors import UserError
 from .ik import solve_ik
 from .model import PRESETS, Arm, scale_arm
 from .simulation import STATUSES, cast, make_scenario, n_steps_for, rollout_batch
@@ -51,10 +52,6 @@ METRICS = ("t1", "t_switch", "n_cycles", "t_converged", "final_endpoint_error", 
 THROUGHPUT_ESTIMATE = 6e6  # trajectory-steps/s, float64, measured by `pmlum bench` on 2 cores
 
 
-class SweepError(ValueError):
-    """A bad sweep definition: one line naming the file, the key and what is accepted."""
-
-
 # ----------------------------------------------------------------------------- definition
 
 
@@ -70,8 +67,8 @@ def load_definition(source, base=None) -> dict:
     """Resolve a sweep definition (a TOML path or a dict) into a validated plain dict.
 
     ``base``: entries that replace the definition's ``[base]`` ones (e.g. the ``[base]`` of a
-    ``pmlum tune`` result). Raises :class:`SweepError` naming the file and the key before any
-    computation.
+    ``pmlum tune`` result). Raises :class:`~pmlum_jax.errors.UserError` naming the file and the
+    key before any computation.
     """
     if isinstance(source, (str, Path)):
         where, raw = str(source), read_toml(source)
@@ -81,7 +78,7 @@ def load_definition(source, base=None) -> dict:
         raw["base"] = dict(raw.get("base", {}), **base)
 
     def fail(key, msg):
-        raise SweepError(f"{where}: '{key}' {msg}")
+        raise UserError(f"{where}: '{key}' {msg}")
 
     for key in raw:
         if key not in TOP_KEYS:
@@ -168,21 +165,38 @@ def load_definition(source, base=None) -> dict:
             try:
                 _base_scenario(d, p, c)
             except ValueError as e:
-                raise SweepError(f"{where}: [base] {e}") from None
+                raise UserError(f"{where}: [base] {e}") from None
     rows = build_rows(d)
     _check_rows(d, rows, fail)
     return d
 
 
 def read_toml(path) -> dict:
-    """A TOML file as a dict; unreadable or invalid files raise a one-line :class:`SweepError`."""
+    """A TOML file as a dict; unreadable or invalid files raise a one-line
+    :class:`~pmlum_jax.errors.UserError`."""
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
     except OSError as e:
-        raise SweepError(f"{path}: cannot read ({e.strerror})") from None
+        raise UserError(f"{path}: cannot read ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
-        raise SweepError(f"{path}: not valid TOML ({e})") from None
+        raise UserError(f"{path}: not valid TOML ({e})") from None
+
+
+PARAM_KEYS = {"P": "P", "D": "D", "eta1": None, "eta2": None, "sb_margin": "sb_margin",
+              "A_max": "a_max", "e1": "e1", "e2": "e2", "tol_q": "tol_q", "tol_v": "tol_v",
+              "link_m_feedback": "link_m_feedback", "period_correction": "period_correction"}
+
+
+def read_params(path) -> dict:
+    """The ``[base]`` table of a parameter TOML file, keys checked against :data:`PARAM_KEYS`."""
+    base = read_toml(path).get("base")
+    if not isinstance(base, dict):
+        raise UserError(f"{path}: needs a [base] table with any of {', '.join(PARAM_KEYS)}")
+    bad = sorted(set(base) - set(PARAM_KEYS))
+    if bad:
+        raise UserError(f"{path}: unknown key '{bad[0]}' in [base]; accepted: {', '.join(PARAM_KEYS)}")
+    return base
 
 
 def _check_axis(name, spec, fail) -> dict:
@@ -264,8 +278,8 @@ def build_rows(d: dict) -> pd.DataFrame:
     for label, names in groups.items():
         lengths = {len(grid[n]["values"]) for n in names}
         if len(lengths) != 1:
-            raise SweepError(f"{d['source']}: axes zipped as '{label}' ({', '.join(names)}) "
-                             f"must have equal lengths, got {sorted(lengths)}")
+            raise UserError(f"{d['source']}: axes zipped as '{label}' ({', '.join(names)}) "
+                            f"must have equal lengths, got {sorted(lengths)}")
         factors.append(names)
     cols = {}
     if factors:
@@ -502,10 +516,10 @@ def run_sweep(definition, out=None, *, chunk_size=None, scheduler=None, executor
     d = load_definition(definition) if not isinstance(definition, dict) or "source" not in definition else definition
     if chunk_size is not None:
         if int(chunk_size) < 1:
-            raise SweepError(f"'--chunk-size' must be >= 1, got {chunk_size}")
+            raise UserError(f"'--chunk-size' must be >= 1, got {chunk_size}")
         d = dict(d, run=dict(d["run"], chunk_size=int(chunk_size)))
     if executor not in ("local", "dask"):
-        raise SweepError(f"'executor' must be local or dask, got {executor!r}")
+        raise UserError(f"'executor' must be local or dask, got {executor!r}")
     if scheduler is not None:
         executor = "dask"
     rows = build_rows(d)
@@ -520,8 +534,8 @@ def run_sweep(definition, out=None, *, chunk_size=None, scheduler=None, executor
             old = json.loads(manifest_path.read_text())
             if old.get("hash") != h:
                 if not overwrite:
-                    raise SweepError(f"{out} holds results of a different sweep definition "
-                                     f"(hash {old.get('hash')} != {h}); use --overwrite or another --out")
+                    raise UserError(f"{out} holds results of a different sweep definition "
+                                    f"(hash {old.get('hash')} != {h}); use --overwrite or another --out")
                 shutil.rmtree(out / "chunks", ignore_errors=True)
         (out / "chunks").mkdir(parents=True, exist_ok=True)
         manifest = dict(definition=d, hash=h, versions=_versions(), seed=d["seed"], rows=len(rows),
@@ -583,11 +597,11 @@ def load_results(path) -> tuple[pd.DataFrame, dict]:
     path = Path(path)
     manifest_path = path / "manifest.json"
     if not manifest_path.exists():
-        raise SweepError(f"{path} is not a sweep result folder (no manifest.json)")
+        raise UserError(f"{path} is not a sweep result folder (no manifest.json)")
     manifest = json.loads(manifest_path.read_text())
     files = sorted((path / "chunks").glob("chunk_*.parquet"))
     if not files:
-        raise SweepError(f"{path} holds no finished chunks yet")
+        raise UserError(f"{path} holds no finished chunks yet")
     df = pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
     return df.sort_values("row", kind="stable").reset_index(drop=True), manifest
 
@@ -597,7 +611,7 @@ def rerun_row(definition, row: int) -> dict:
     d = definition if isinstance(definition, dict) and "source" in definition else load_definition(definition)
     rows = build_rows(d)
     if not 0 <= row < len(rows):
-        raise SweepError(f"'row' must be in [0, {len(rows) - 1}], got {row}")
+        raise UserError(f"'row' must be in [0, {len(rows) - 1}], got {row}")
     one = dict(d, run=dict(d["run"], chunk_size=2))
     return run_chunk(one, rows.iloc[[row]]).iloc[0].to_dict()
 
@@ -624,39 +638,3 @@ def dry_run(d: dict) -> str:
             f"{len(chunks)} chunks of <= {d['run']['chunk_size']}, {n_steps} steps of "
             f"{d['run']['dt']} s each; estimated {est:.0f} s on a 2-core machine "
             f"(at ~{THROUGHPUT_ESTIMATE:.0e} trajectory-steps/s plus compile)")
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def register_cli(sub):
-    p = sub.add_parser("sweep", help="run a sweep definition (TOML) into a result folder")
-    p.add_argument("file", help="sweep definition, e.g. sweeps/mc_aap1.toml")
-    p.add_argument("--out", help="result folder (default results/<name>)")
-    p.add_argument("--dry-run", action="store_true", help="print rows, chunking and a time estimate")
-    p.add_argument("--chunk-size", type=int, help="rows per compiled call (default from the file)")
-    p.add_argument("--executor", default="local", choices=("local", "dask"))
-    p.add_argument("--scheduler", help="address of a dask.distributed scheduler (implies --executor dask)")
-    p.add_argument("--overwrite", action="store_true", help="replace results of a different definition")
-    p.add_argument("--params", help="TOML file whose [base] table overrides the definition's "
-                   "(e.g. tuned.toml from 'pmlum tune')")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=_cmd_sweep)
-
-
-def _cmd_sweep(a):
-    from .cli import read_params
-
-    d = load_definition(a.file, read_params(a.params) if a.params else None)
-    if a.chunk_size is not None:
-        if a.chunk_size < 1:
-            raise SweepError(f"'--chunk-size' must be >= 1, got {a.chunk_size}")
-        d = dict(d, run=dict(d["run"], chunk_size=a.chunk_size))
-    if a.dry_run:
-        print(dry_run(d))
-        return
-    out = Path(a.out) if a.out else Path("results") / d["name"]
-    df = run_sweep(d, out, scheduler=a.scheduler, executor=a.executor, overwrite=a.overwrite,
-                   progress=not a.no_progress)
-    print(summarize(df).to_markdown(index=False, floatfmt=".4g"))
-    print(f"wrote {len(df)} rows to {out}")

@@ -12,8 +12,9 @@ import pandas as pd
 import pytest
 
 import pmlum_jax as pj
+from pmlum_jax.errors import UserError
 from pmlum_jax.simulation import STATUSES, rollout
-from pmlum_jax.sweep import SweepError, build_rows, load_definition, load_results, rerun_row, run_sweep
+from pmlum_jax.sweep import build_rows, load_definition, load_results, rerun_row, run_sweep
 
 QD = [1.4290, -1.0792, -1.8458]
 RUN = {"dt": 0.02, "t_final": 30.0, "chunk_size": 8}
@@ -115,7 +116,7 @@ def test_kill_and_resume_equals_uninterrupted_run(tmp_path):
     assert manifest["rows_skipped"] >= 4 * n_done - 4 and manifest["status"] == "complete"
     # a different definition on the same folder is refused, unless overwrite
     path.write_text(path.read_text().replace("seed = 1", "seed = 2"))
-    with pytest.raises(SweepError, match="different sweep definition"):
+    with pytest.raises(UserError, match="different sweep definition"):
         run_sweep(str(path), out, progress=False)
     assert len(run_sweep(str(path), out, progress=False, overwrite=True)) == 48
 
@@ -147,7 +148,7 @@ def test_dask_local_cluster_gives_identical_frame(tmp_path):
 def test_bad_definitions_fail_before_compute_naming_the_key(patch, key):
     d = grid_def()
     d.update(patch)
-    with pytest.raises(SweepError) as e:
+    with pytest.raises(UserError) as e:
         load_definition(d)
     assert key in str(e.value) and "\n" not in str(e.value)
 
@@ -175,7 +176,7 @@ def test_diverging_row_is_flagged_and_the_sweep_goes_on():
 def test_params_file_overrides_the_base(tmp_path):
     params = tmp_path / "tuned.toml"
     params.write_text("[base]\nP = 3.5\nD = 2.5\n")
-    from pmlum_jax.cli import read_params
+    from pmlum_jax.sweep import read_params
     d = load_definition(grid_def(axes={"eta1": {"values": [0.5]}}), read_params(params))
     assert d["base"]["P"] == 3.5 and d["base"]["sb_margin"] == 0.3
     df = run_sweep(d, progress=False)
@@ -187,5 +188,5 @@ def test_params_file_overrides_the_base(tmp_path):
 def test_model_error_per_field_and_invalid_plant():
     ok = load_definition(grid_def(axes={"model_error_l": {"values": [0.0, 0.5]}}))  # l: 0.5 L -> 0.75 L
     assert len(build_rows(ok)) == 2
-    with pytest.raises(SweepError, match="model_error_l.*l <= L"):
+    with pytest.raises(UserError, match="model_error_l.*l <= L"):
         load_definition(grid_def(axes={"model_error_l": {"values": [1.5]}}))  # l = 1.25 L

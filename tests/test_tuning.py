@@ -7,8 +7,9 @@ from jax.flatten_util import ravel_pytree
 
 import pmlum_jax as pj
 from pmlum_jax import tuning as T
-from pmlum_jax.cli import main, read_params
+from pmlum_jax.cli import main
 from pmlum_jax.model import mass_and_bias
+from pmlum_jax.sweep import read_params
 
 from conftest import random_arm
 

@@ -1,26 +1,16 @@
-"""Command line: ``pmlum simulate``, ``pmlum paper`` (and the commands of later modules).
-
-Every user error is reported as one line ``pmlum: error: ...`` with exit code 2.
-"""
+"""``pmlum simulate`` (one paper case with overrides) and ``pmlum paper`` (the 12 cases)."""
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-
-class UserError(ValueError):
-    """Bad input from the command line or a file: printed as one line, exit code 2."""
-
-
-def _new_out_dir(prefix: str) -> Path:
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
-    return Path("results") / f"{prefix}-{stamp}"
+from ..errors import UserError
+from ..io import new_out_dir
+from ..sweep import PARAM_KEYS, read_params
 
 
 def _floats(s: str):
@@ -67,9 +57,9 @@ def case_from_args(a) -> tuple:
     """(scenario, meta) of a paper case with the command-line overrides applied."""
     import jax.numpy as jnp
 
-    from .cases import disturbance_vector, paper_case
-    from .ik import solve_ik
-    from .simulation import make_scenario
+    from ..cases import disturbance_vector, paper_case
+    from ..ik import solve_ik
+    from ..simulation import make_scenario
 
     if a.params:
         _apply_params_file(a)
@@ -96,32 +86,16 @@ def case_from_args(a) -> tuple:
                         A_max=a.a_max, link_m_feedback=a.link_m_feedback,
                         period_correction=a.period_correction, dt=a.dt,
                         dtype=jnp.float32 if a.float32 else None)
-    from .model import endpoint
+    from ..model import endpoint
     meta["target"] = [float(x) for x in np.asarray(endpoint(arm, scn.q_d))]
     return scn, meta
 
 
-PARAM_KEYS = {"P": "P", "D": "D", "eta1": None, "eta2": None, "sb_margin": "sb_margin",
-              "A_max": "a_max", "e1": "e1", "e2": "e2", "tol_q": "tol_q", "tol_v": "tol_v",
-              "link_m_feedback": "link_m_feedback", "period_correction": "period_correction"}
-
-
-def read_params(path) -> dict:
-    """The ``[base]`` table of a parameter TOML file, keys checked against :data:`PARAM_KEYS`."""
-    from .sweep import read_toml
-
-    base = read_toml(path).get("base")
-    if not isinstance(base, dict):
-        raise UserError(f"{path}: needs a [base] table with any of {', '.join(PARAM_KEYS)}")
-    bad = sorted(set(base) - set(PARAM_KEYS))
-    if bad:
-        raise UserError(f"{path}: unknown key '{bad[0]}' in [base]; accepted: {', '.join(PARAM_KEYS)}")
-    return base
-
-
 def _apply_params_file(a):
     """Fill options left at their defaults from ``--params`` (an option given with a non-default value wins)."""
-    defaults = vars(build_parser().parse_args(["simulate"]))
+    p = argparse.ArgumentParser()
+    add_case_options(p)
+    defaults = vars(p.parse_args([]))
     base = read_params(a.params)
     for key, value in base.items():
         dest = PARAM_KEYS[key]
@@ -148,12 +122,12 @@ def _print_metrics(m: dict):
 def cmd_simulate(a):
     import pandas as pd
 
-    from .plots import plot_trajectory
-    from .simulation import simulate
+    from ..plots import plot_trajectory
+    from ..simulation import simulate
 
     scn, meta = case_from_args(a)
     res = simulate(scn, a.t_final)
-    out = Path(a.out) if a.out else _new_out_dir(f"simulate-{meta['preset']}-{meta['case']}")
+    out = Path(a.out) if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}")
     out.mkdir(parents=True, exist_ok=True)
     m = res.metrics
     print(f"{meta['preset']} case {meta['case']}  (paper t1 = {meta['paper_t1']} s, q_d from {meta['q_d_source']})")
@@ -176,13 +150,13 @@ def cmd_simulate(a):
 
 
 def cmd_paper(a):
-    from .paper import paper_table, table_markdown
+    from ..paper import paper_table, table_markdown
 
     if len(a.eta) != 2:
         raise UserError(f"'--eta' takes two values 'eta1 eta2', got {len(a.eta)}")
     df = paper_table(t_final=a.t_final, dt=a.dt, eta=tuple(a.eta), sb_margin=a.sb_margin,
                      link_m_feedback=a.link_m_feedback, dist_joints=_dist_joints(a.dist_joints))
-    out = Path(a.out) if a.out else _new_out_dir("paper")
+    out = Path(a.out) if a.out else new_out_dir("paper")
     out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / "paper_table.csv", index=False)
     md = table_markdown(df)
@@ -191,9 +165,8 @@ def cmd_paper(a):
     print(f"wrote {out}/paper_table.csv, paper_table.md")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pmlum", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
+def register(sub):
+    """Add ``pmlum simulate`` and ``pmlum paper`` to the ``pmlum`` subparsers."""
     s = sub.add_parser("simulate", help="run one paper case (with overrides), write summary, trajectory, figure")
     add_case_options(s)
     s.add_argument("--out", help="output folder (default: a new folder under results/)")
@@ -207,37 +180,3 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dist-joints", default="all")
     s.add_argument("--out")
     s.set_defaults(func=cmd_paper)
-    for register in _extensions():
-        register(sub)
-    return p
-
-
-def _extensions():
-    """``register(subparsers)`` functions of the commands defined in other modules.
-
-    Each module adds its own line; a module's ``register_cli(sub)`` adds one subcommand whose
-    ``func(args)`` raises ``ValueError``/``UserError`` for bad input (one line, exit 2).
-    """
-    from .bench import register_cli as _bench
-    from .sweep import register_cli as _sweep
-
-    registers = [_sweep, _bench]
-    from .report import register_cli as _report; registers.append(_report)
-    from .roa import register_cli as _roa; registers.append(_roa)
-    from .tuning import register_cli as _tune; registers.append(_tune)
-    return registers
-
-
-def main(argv=None):
-    parser = build_parser()
-    a = parser.parse_args(argv)
-    try:
-        a.func(a)
-    except (ValueError, OSError) as e:
-        print(f"pmlum: error: {e}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

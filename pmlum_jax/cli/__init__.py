@@ -1,0 +1,38 @@
+"""Command line: ``pmlum simulate``, ``pmlum paper`` (and the commands of later modules).
+
+Every user error is reported as one line ``pmlum: error: ...`` with exit code 2.
+
+One module per command group holds its argparse code and its ``cmd_*`` function:
+:mod:`.simulate` (``simulate``, ``paper``), :mod:`.sweep`, :mod:`.bench`, :mod:`.report`,
+:mod:`.roa` and :mod:`.tune`. Each has ``register(subparsers)``, which adds its subcommands;
+a subcommand's ``func(args)`` raises ``ValueError``/``UserError`` for bad input (one line,
+exit 2). The library modules never import this package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import bench, report, roa, simulate, sweep, tune
+
+_GROUPS = (simulate, sweep, bench, report, roa, tune)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pmlum", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    for group in _GROUPS:
+        group.register(sub)
+    return p
+
+
+def main(argv=None):
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    try:
+        a.func(a)
+    except (ValueError, OSError) as e:
+        print(f"pmlum: error: {e}", file=sys.stderr)
+        return 2
+    return 0
