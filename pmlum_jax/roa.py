@@ -258,7 +258,7 @@ def one_cycle_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), p
     cp = SimpleNamespace(eta1=df["eta1"].to_numpy(), eta2=df["eta2"].to_numpy(),
                          period_correction=df["period_correction"].to_numpy())
     df["T_eq41"] = np.asarray(C.steering_period(cp, df["q20"].to_numpy(), df["v0"].to_numpy(), q2d_w))
-    t_final = float(df["T_eq41"].max()) + 4 * dt  # rounded T <= T + dt
+    t_final = (np.ceil(float(df["T_eq41"].max()) / dt) + 4) * dt  # rounded T <= T + dt, whole steps
     base = {"q0": [float(x) for x in q_d], "steer_start": True, **options}
     sim = _run_cells(f"one_cycle_{preset}", preset, q_d, df,
                      {"q20": f"q0_{n}", "v0": f"qd0_{n}", "eta1": "eta1", "eta2": "eta2",
