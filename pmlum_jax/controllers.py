@@ -276,16 +276,20 @@ def schur_active(M):
     return [[M[i][j] - M[i][m] * M[m][j] / M[m][m] for j in range(m)] for i in range(m)]
 
 
-def observer_update(cp: ControlParams, d_hat, S, qd_a0, qd_a1, v0, v1, dt):
-    """Disturbance-observer estimate after one step (§7.3), shape (m,).
+def observer_update(cp: ControlParams, st: SteerState, d_hat, S, qd_a0, qd_a1, v0, v1, dt):
+    """Disturbance-observer estimate after one step run in mode ``st.mode`` (§7.3), shape (m,).
 
     Over a step the active velocities changed by ``qd_a1 - qd_a0`` where the law asked for
     the mean of ``v0`` and ``v1`` (trapezoid, O(dt^2)); ``S`` times the difference is the
     torque the estimate still misses. The estimate moves toward it with time constant
-    ``dob_tau`` (0: off, the estimate stays exactly 0).
+    ``dob_tau`` (0: off, the estimate stays exactly 0). It learns only while the links are
+    held (STAGE1, DONE) and is frozen, but still applied, during a cycle: a lagging estimate
+    of the cycle's fast torque mismatch would break the zero integrals of ``u`` (eq. 25-26),
+    to which the PL responds to first order.
     """
     miss = (qd_a1 - qd_a0) / dt - (v0 + v1) / 2
     m = miss.shape[0]
     torque = jnp.stack([sum(S[i][j] * miss[j] for j in range(m)) for i in range(m)])
     gain = jnp.minimum(dt / jnp.where(cp.dob_tau > 0, cp.dob_tau, 1.0), 1.0)
-    return jnp.where(cp.dob_tau > 0, d_hat + gain * torque, d_hat)
+    learn = (cp.dob_tau > 0) & ((st.mode == STAGE1) | (st.mode == DONE))
+    return jnp.where(learn, d_hat + gain * torque, d_hat)

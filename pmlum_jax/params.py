@@ -42,8 +42,8 @@ class Param(NamedTuple):
 
     @property
     def flag(self) -> str:
-        """The command-line flag, e.g. ``--sb-margin`` (``--P``, ``--A-max`` keep their case)."""
-        return "--" + self.name.replace("_", "-")
+        """The command-line flag, e.g. ``--sb-margin``, ``--a-max`` (one-letter gains: ``--P``)."""
+        return "--" + (self.name if len(self.name) == 1 else self.name.lower().replace("_", "-"))
 
     def value(self, profile: str):
         return self.default if profile == "paper" or self.robust is None else self.robust

@@ -176,7 +176,7 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     # the observer compares the last step's change of velocity with what its law asked for
     v_end = jnp.stack(C.active_accel(cp, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2))
     m = v_end.shape[0]
-    d_hat = jnp.where(k > 0, C.observer_update(cp, c.d_hat, [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
+    d_hat = jnp.where(k > 0, C.observer_update(cp, c.steer, c.d_hat, [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
                                                c.qd_prev, c.qd[:m], c.v_prev, v_end, dt), c.d_hat)
     st = materialize(C.update_mode(controller_arm(scn), cp, c.steer, t, c.q, c.qd, scn.q_d, dt), token)
     switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
@@ -199,7 +199,7 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
         d_hat=d_hat, qd_prev=c.qd[:m], v_prev=jnp.stack(v),
         S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]),
     )
-    out = (new.q, new.qd, tau, st.mode) if record else None
+    out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
     return new, out
 
 
@@ -236,8 +236,9 @@ def metrics(scn: Scenario, c: Carry) -> dict:
 def rollout(scn: Scenario, n_steps: int, record: bool = False, token=None):
     """Run ``n_steps`` steps of the hybrid closed loop; returns ``(metrics, trajectory)``.
 
-    ``trajectory`` is ``None`` unless ``record``; else ``(q, qd, tau, mode)`` per step, the
-    state after the step and the torque and mode applied during it. ``token``: a run-time
+    ``trajectory`` is ``None`` unless ``record``; else ``(q, qd, tau, mode, cycle)`` per
+    step: the state after the step, and the torque, mode and number of cycles (steering and
+    approach) started so far, applied during it. ``token``: a run-time
     int32 1 that switches on the fusion barriers of :func:`materialize` (``None``: none; the
     arithmetic, and so the result, is the same either way). Batch with
     :func:`rollout_batch`.
@@ -360,7 +361,7 @@ class SimResult(NamedTuple):
 def simulate(scn: Scenario, t_final: float) -> SimResult:
     """Run one scenario for ``t_final`` seconds, recording the trajectory."""
     n_steps = n_steps_for(t_final, scn.dt)
-    met, (q, qd, tau, mode) = rollout(scn, n_steps, True)
+    met, (q, qd, tau, mode, cycle) = rollout(scn, n_steps, True)
     q0 = np.asarray(scn.q0)[None]
     q_all = np.concatenate([q0, np.asarray(q)])
     traj = dict(
@@ -368,6 +369,7 @@ def simulate(scn: Scenario, t_final: float) -> SimResult:
         q=q_all, qd=np.concatenate([np.asarray(scn.qd0)[None], np.asarray(qd)]),
         tau=np.concatenate([np.asarray(tau), np.asarray(tau)[-1:]]),
         mode=np.concatenate([np.asarray(mode), np.asarray(mode)[-1:]]),
+        cycle=np.concatenate([np.asarray(cycle), np.asarray(cycle)[-1:]]),
         endpoint=np.asarray(jax.vmap(endpoint, (None, 0))(scn.arm, jnp.asarray(q_all))),
     )
     return SimResult(metrics_to_python(met), traj)

@@ -1,0 +1,55 @@
+"""Command-line flags of the controller parameters, derived from :data:`pmlum_jax.params.CONTROL`."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..errors import UserError
+from ..params import CONTROL, PROFILES
+
+
+def floats(s: str):
+    """'0.7 0.6, 0.8' -> [0.7, 0.6, 0.8]; a one-line error naming the text otherwise."""
+    try:
+        return [float(x) for x in s.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by spaces or commas, got {s!r}") from None
+
+
+def _fmt(v):
+    return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}"
+
+
+def add_control_options(p: argparse.ArgumentParser, skip=()):
+    """``--profile`` and one flag per controller parameter (default: the profile's value).
+
+    Gains take one value or one per active link; switches are ``--x`` / ``--no-x``.
+    ``--eta 'eta1 eta2'`` is kept as a shorthand for ``--eta1``, ``--eta2``.
+    """
+    p.add_argument("--profile", choices=PROFILES, default=None,
+                   help="paper (the literal method, default) or robust (every remedy on); "
+                        "flags below override its values")
+    for prm in CONTROL:
+        if prm.name in skip:
+            continue
+        unit = f" [{prm.unit}]" if prm.unit else ""
+        text = f"{prm.doc}{unit}; paper {_fmt(prm.default)}, robust {_fmt(prm.value('robust'))}"
+        if prm.kind == "switch":
+            p.add_argument(prm.flag, dest=prm.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            p.add_argument(prm.flag, dest=prm.name, type=floats if prm.kind == "gains" else float, default=None,
+                           help=text.replace("%", "%%"))
+    if "eta1" not in skip:
+        p.add_argument("--eta", type=floats, help="shorthand for '--eta1 X --eta2 Y': 'X Y'")
+
+
+def control_from_args(a, skip=()) -> dict:
+    """The controller parameters given on the command line (``None`` = not given)."""
+    given = {prm.name: getattr(a, prm.name) for prm in CONTROL if prm.name not in skip}
+    eta = getattr(a, "eta", None)
+    if eta is not None:
+        if len(eta) != 2:
+            raise UserError(f"'--eta' takes two values 'eta1 eta2', got {len(eta)}")
+        for name, value in zip(("eta1", "eta2"), eta):
+            given[name] = value if given[name] is None else given[name]
+    return {k: v for k, v in given.items() if v is not None}
