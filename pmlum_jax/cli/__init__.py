@@ -12,6 +12,7 @@ exit 2). The library modules never import this package.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from . import bench, report, roa, simulate, sweep, tune
@@ -28,10 +29,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None):
+    """Run one command; returns the exit status: 0, 2 (a user error, one line on stderr),
+    130 (interrupted by Ctrl-C, one line) or 141 (stdout closed early, e.g. piped into ``head``)."""
     parser = build_parser()
     a = parser.parse_args(argv)
     try:
         a.func(a)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+    except BrokenPipeError:
+        # The reader (e.g. `head`) has gone: stop quietly. Point stdout at devnull so that
+        # the interpreter's final flush does not complain again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except KeyboardInterrupt as e:
+        msg = str(e)
+        print(f"pmlum: interrupted{': ' + msg if msg else ''}", file=sys.stderr)
+        return 130
     except (ValueError, OSError) as e:
         print(f"pmlum: error: {e}", file=sys.stderr)
         return 2

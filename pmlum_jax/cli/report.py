@@ -2,22 +2,36 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
-from ..report import robustness_report, status_counts
+from ..errors import UserError
+from ..report import completeness, robustness_report, status_counts
 from ..sweep import load_results
 
 
 def cmd_report(a):
     """``pmlum report DIR [--out OUT]``: the robustness report of a sweep result folder."""
     src = Path(a.dir)
+    if src.is_file():
+        raise UserError(f"'{src}' is a file, not a sweep result folder; pass the folder that "
+                        f"'pmlum sweep' wrote (its --out, default results/<name>)")
     if not src.is_dir():
-        raise ValueError(f"sweep result folder '{src}' does not exist")
+        raise UserError(f"sweep result folder '{src}' does not exist")
     if not any(src.rglob("*.parquet")):
-        raise ValueError(f"no parquet files in '{src}'")
+        raise UserError(f"no parquet files in '{src}'")
+    if a.bins < 1:
+        raise UserError(f"'--bins' must be an integer >= 1, got {a.bins}")
     df, manifest = load_results(src)
+    incomplete = completeness(df, manifest)
+    if incomplete:
+        print(f"pmlum: warning: {incomplete}; the report covers the finished rows only "
+              f"(re-run the sweep command to finish it)", file=sys.stderr)
     axes = list(manifest.get("axes", []))
-    paths = robustness_report(df, axes, Path(a.out) if a.out else src / "report", bins=a.bins)
+    paths = robustness_report(df, axes, Path(a.out) if a.out else src / "report", bins=a.bins,
+                              incomplete=incomplete)
+    if incomplete:
+        print(incomplete)
     k = int(status_counts(df)["count"].iloc[0])
     print(f"{len(df)} trajectories, {k} converged; axes: {', '.join(axes) if axes else 'none'}")
     print(f"wrote {len(paths)} files to {paths['report.md'].parent}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -40,9 +41,57 @@ def register(sub):
     p.add_argument("--a-max", type=float, default=float("inf"), help="cap on the amplitude A")
     p.add_argument("--link-m-feedback", action="store_true", help="feedback on link m in stage 2")
     p.add_argument("--period-correction", action="store_true", help="eq. 41 with the mean velocity")
-    p.add_argument("--out", help="output folder (default: a new folder under results/)")
+    p.add_argument("--out", help="output folder (default: a new folder under results/); the same "
+                   "command on the same folder resumes, other results there are refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="remove the results of another roa command from --out first")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_roa)
+
+
+ARGS_FILE = "roa_args.json"  # the defining arguments of the run in an --out folder
+_NOT_DEFINING = ("out", "overwrite", "no_progress", "func")
+_RESULT_FILES = ("roa", "initial_angles", "one_cycle")  # .parquet, .csv
+_FIGURES = ("roa.png", "roa_zoom_cycles.png", "roa_zoom_error.png", "initial_angles_status.png",
+            "initial_angles_cycles.png", "one_cycle.png", "summary.md")
+_SWEEPS = ("sweep_roa", "sweep_initial_angles", "sweep_one_cycle")
+
+
+def _prepare_out(a, out: Path) -> Path:
+    """Check ``--out`` before computing: a new or empty folder, or one holding the results of
+    this very command (resumed); anything else is refused unless ``--overwrite``, which first
+    removes the files a roa run writes (so no stale map stays beside the new ones)."""
+    import json
+    import shutil
+
+    from ..errors import UserError
+    from ..io import json_safe, prepare_out_dir, write_json
+
+    args = json.loads(json.dumps(json_safe({k: v for k, v in vars(a).items() if k not in _NOT_DEFINING})))
+    if out.is_dir() and any(out.iterdir()):
+        try:
+            old = json.loads((out / ARGS_FILE).read_text())
+        except (OSError, ValueError):
+            old = None
+        if old != args and not a.overwrite:
+            if old is None:
+                why = f"holds other files ({', '.join(sorted(x.name for x in out.iterdir())[:3])}, ...)"
+            else:
+                diff = sorted(k for k in set(old) | set(args) if old.get(k) != args.get(k))
+                why = f"holds the results of a roa run with other arguments ({', '.join(diff)})"
+            raise UserError(f"'--out' {out} {why}; use --overwrite to replace them, or another --out")
+        if a.overwrite:
+            for stem in _RESULT_FILES:
+                for ext in (".parquet", ".csv"):
+                    (out / f"{stem}{ext}").unlink(missing_ok=True)
+            for name in _FIGURES + (ARGS_FILE,):
+                (out / name).unlink(missing_ok=True)
+            for name in _SWEEPS:
+                if (out / name / "manifest.json").exists():
+                    shutil.rmtree(out / name)
+    prepare_out_dir(out, reuse=True)
+    write_json(args, out / ARGS_FILE)
+    return out
 
 
 def _save(fig, path: Path):
@@ -51,7 +100,7 @@ def _save(fig, path: Path):
 
 
 def _md(df: pd.DataFrame) -> str:
-    return df.to_markdown(index=False, floatfmt=".3g")
+    return df.to_markdown(index=False, floatfmt=".3g").replace(" nan ", " n/a ")
 
 
 def cmd_roa(a):
@@ -63,8 +112,7 @@ def cmd_roa(a):
         raise ValueError("'--nq' and '--nv' must be >= 2 and '--vmax' > 0")
     etas = [tuple(e) for e in (a.eta or [[0.5, 0.5]])]
     options = dict(sb_margin=a.sb_margin, A_max=a.a_max, link_m_feedback=a.link_m_feedback)
-    out = Path(a.out) if a.out else new_out_dir(f"roa-{a.preset.upper()}")
-    out.mkdir(parents=True, exist_ok=True)
+    out = _prepare_out(a, Path(a.out) if a.out else new_out_dir(f"roa-{a.preset.upper()}"))
     progress = not a.no_progress
     t0 = time.time()
     crit = (f"converged = all joints within tolerance (1e-3 rad, 1e-3 rad/s) at some step, with at "
@@ -98,6 +146,18 @@ def cmd_roa(a):
         figs["roa_zoom_cycles.png"] = plot_roa(df, value="cycles", zoom=True)
         figs["roa_zoom_error.png"] = plot_roa(df, value="log10_error", zoom=True)
     summ = summarize_roa(df)
+    empty = summ[summ["admissible"] == 0]
+    if len(empty):
+        which = "" if len(empty) == len(summ) else " for eta " + ", ".join(
+            f"({e1:g}, {e2:g})" for e1, e2 in zip(empty["eta1"], empty["eta2"]))
+        if a.over_initial_angles:
+            msg = (f"no cell of the {a.nq} x {a.nq} grid of initial angles switched to stage 2{which}, so the "
+                   f"outcome fractions are undefined (n/a); try another --case or a longer --t-final")
+        else:
+            msg = (f"no cell of the --nq {a.nq} x --nv {a.nv} grid lies in S_b (eq. 45){which}, so the outcome "
+                   f"fractions are undefined (n/a); the grid misses S_b: use a finer one, e.g. --nq 361 --nv 41")
+        print(f"pmlum: warning: {msg}", file=sys.stderr)
+        lines += [f"**Warning: {msg}.**", ""]
     lines += ["## Outcome", "", _md(summ), ""]
     if summ["unresolved"].sum():
         lines += [f"{int(summ['unresolved'].sum())} admissible cells have a first period shorter than "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
 
 from ..errors import UserError
@@ -25,7 +27,14 @@ def register(sub):
 
 
 def cmd_sweep(a):
-    d = load_definition(a.file, read_params(a.params) if a.params else None)
+    params = read_params(a.params) if a.params else None
+    d = load_definition(a.file, params)
+    for key in params or ():
+        shadow = [ax for ax in d["axes"] if ax == key or (key in ("P", "D") and ax.startswith(key + "_"))]
+        if shadow:
+            print(f"pmlum: warning: --params: '{key}' is an axis of {a.file}"
+                  f"{' (' + ', '.join(shadow) + ')' if shadow != [key] else ''}, the file's value is not used",
+                  file=sys.stderr)
     if a.chunk_size is not None:
         if a.chunk_size < 1:
             raise UserError(f"'--chunk-size' must be >= 1, got {a.chunk_size}")
@@ -34,7 +43,19 @@ def cmd_sweep(a):
         print(dry_run(d))
         return
     out = Path(a.out) if a.out else Path("results") / d["name"]
-    df = run_sweep(d, out, scheduler=a.scheduler, executor=a.executor, overwrite=a.overwrite,
-                   progress=not a.no_progress)
+    try:
+        df = run_sweep(d, out, scheduler=a.scheduler, executor=a.executor, overwrite=a.overwrite,
+                       progress=not a.no_progress)
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(_interrupted(out)) from None
     print(summarize(df).to_markdown(index=False, floatfmt=".4g"))
     print(f"wrote {len(df)} rows to {out}")
+
+
+def _interrupted(out: Path) -> str:
+    """What an interrupted sweep left in ``out``, as the one line ``pmlum`` prints."""
+    try:
+        m = json.loads((out / "manifest.json").read_text())
+        return (f"{m['rows_done']} of {m['rows']} rows done; re-run the same command to resume")
+    except (OSError, ValueError, KeyError):
+        return "re-run the same command to resume"
