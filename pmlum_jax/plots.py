@@ -13,34 +13,162 @@ def _wrap(a):
     return np.pi - np.mod(np.pi - np.asarray(a), 2 * np.pi)
 
 
-def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str = ""):
-    """The 4-panel figure of the paper's Figures 2-13: angles with targets, velocities,
-    torques, endpoint with target; the stage switch is marked by a dashed line."""
-    t = traj["t"]
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    n = traj["q"].shape[1]
+def _robust_limit(v, pct=99.0, ratio=3.0):
+    """Symmetric y-limit of ``v`` and its largest magnitude: the max, or the ``pct`` percentile
+    of ``|v|`` (padded) when the max is more than ``ratio`` times that (a few spikes)."""
+    a = np.abs(np.asarray(v, float))
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return 1.0, 0.0
+    top = float(a.max())
+    p = float(np.percentile(a, pct))
+    if top <= ratio * p or p <= 0:
+        return max(top, 1e-12) * 1.05, top
+    return p * 1.15, top
+
+
+def _envelope(t, y, n_bins=1000):
+    """(t, min, max) of ``y`` in ``n_bins`` equal time bins (all points if fewer)."""
+    y = np.asarray(y, float)
+    if len(t) <= 2 * n_bins:
+        return t, y, y
+    edges = np.linspace(0, len(t), n_bins + 1).astype(int)
+    lo = np.minimum.reduceat(np.where(np.isfinite(y), y, np.inf), edges[:-1])
+    hi = np.maximum.reduceat(np.where(np.isfinite(y), y, -np.inf), edges[:-1])
+    bad = ~np.isfinite(lo) | ~np.isfinite(hi)
+    lo[bad], hi[bad] = np.nan, np.nan
+    return t[edges[:-1]], lo, hi
+
+
+def _band(ax, t, y, color, label, lw=1.0, log=False):
+    """A line that stays readable when it oscillates faster than the pixels: its min-max
+    envelope per time bin, edges drawn thin and the band filled translucent (a smooth
+    signal has min = max, so it looks like a plain line)."""
+    tb, lo, hi = _envelope(t, y)
+    if log:
+        lo, hi = np.maximum(lo, log), np.maximum(hi, log)
+    ax.plot(tb, hi, color=color, lw=lw, label=label)
+    if np.any(hi > lo):
+        ax.plot(tb, lo, color=color, lw=lw * 0.7)
+        ax.fill_between(tb, lo, hi, color=color, alpha=0.25, lw=0)
+
+
+def _steering_spans(ax, t, mode):
+    """Shade the intervals spent in stage 2 (steering or approach cycles)."""
+    if mode is None:
+        return False
+    on = np.isin(np.asarray(mode), (1, 3))  # controllers.STEER, APPROACH
+    if not on.any():
+        return False
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(int), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):
+        ax.axvspan(t[a], t[min(b, len(t) - 1)], color="tab:blue", alpha=0.07, lw=0)
+    return True
+
+
+def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str = "", *,
+                    t1=float("nan"), t_converged=float("nan"), tol_q=None, status=None):
+    """The paper's Figures 2-13 and what decides the outcome, in 5 panels.
+
+    Top: joint angles, continuous (each shifted by whole turns to start within pi of its
+    target, so a spinning link is a ramp, not a sawtooth; a link more than 1.5 turns away is
+    drawn on its own right-hand axis) with the targets dotted; joint velocities. Middle:
+    active torques, endpoint with its target. Bottom, full width: the errors
+    ``|wrap(q_i - q_id)|`` on a log scale with the tolerance ``tol_q``. Vertical lines mark
+    ``t1`` (S_a reached), the stage switch and ``t_converged``; stage 2 (steering or
+    approach cycles) is shaded. A signal that oscillates faster than the pixels is drawn as
+    its min-max band (translucent), so it does not hide the others; a torque range with a
+    few large spikes is clipped to the 99th percentile (said in the panel title). Pass what
+    is known: NaN times are not drawn.
+    """
+    t = np.asarray(traj["t"])
+    q = np.asarray(traj["q"], float)
+    n = q.shape[1]
+    q_d = np.asarray(q_d, float)
+    fig = plt.figure(figsize=(12, 9.6))
+    gs = fig.add_gridspec(3, 2, height_ratios=[1, 1, 1.15])
+    a_q = fig.add_subplot(gs[0, 0])
+    panels = [a_q, fig.add_subplot(gs[0, 1], sharex=a_q), fig.add_subplot(gs[1, 0], sharex=a_q),
+              fig.add_subplot(gs[1, 1], sharex=a_q), fig.add_subplot(gs[2, :], sharex=a_q)]
+    a_q, a_v, a_tau, a_xy, a_err = panels
+    names = [f"q{i + 1} ({'passive' if i == n - 1 else 'active'})" for i in range(n)]
+
+    # angles: continuous, shifted by whole turns to start near the target
+    qc = np.unwrap(q, axis=0)
+    qc = qc - 2 * np.pi * np.round((qc[:1] - q_d[None]) / (2 * np.pi))
+    away = np.nanmax(np.abs(qc - q_d[None]), axis=0) if np.isfinite(qc).any() else np.zeros(n)
+    spin = [i for i in range(n) if away[i] > 3 * np.pi]
+    a_spin = a_q.twinx() if spin else None
     for i in range(n):
-        c = f"C{i}"
-        kind = "passive" if i == n - 1 else "active"
-        ax[0, 0].plot(t, _wrap(traj["q"][:, i]), c, label=f"q{i + 1} ({kind})")
-        ax[0, 0].axhline(_wrap(q_d[i]), color=c, ls=":", lw=1)
-        ax[0, 1].plot(t, traj["qd"][:, i], c, label=f"dq{i + 1}")
-        if i < n - 1:
-            ax[1, 0].plot(t, traj["tau"][:, i], c, label=f"tau{i + 1}")
+        ax = a_spin if i in spin else a_q
+        ax.plot(t, qc[:, i], f"C{i}", ls="-" if i not in spin else "-.",
+                label=names[i] + (", right axis" if i in spin else ""))
+        if i not in spin:
+            a_q.axhline(q_d[i], color=f"C{i}", ls=":", lw=1)
+    q_title = "joint angles, continuous (dotted: targets)"
+    if spin:
+        a_spin.set_ylabel(", ".join(f"q{i + 1}" for i in spin) + " [rad] (spins)")
+        q_title += f"; {', '.join(f'q{i + 1}' for i in spin)} spin(s): right axis"
+    # velocities, torques: dense oscillations as bands, spikes clipped
+    qd = np.asarray(traj["qd"], float)
+    for i in range(n):
+        _band(a_v, t, qd[:, i], f"C{i}", f"dq{i + 1}")
+    lim, top = _robust_limit(qd)
+    a_v.set_ylim(-lim, lim)
+    v_title = "joint velocities" + (f" (clipped; max |dq| = {top:.3g} rad/s)" if top > lim else "")
+    tau = np.asarray(traj["tau"], float)
+    for i in range(n - 1):
+        _band(a_tau, t, tau[:, i], f"C{i}", f"tau{i + 1}", lw=0.8)
+    lim, top = _robust_limit(tau[:, : n - 1])
+    a_tau.set_ylim(-lim, lim)
+    tau_title = "active torques" + (f" (clipped at the 99th percentile; max |tau| = {top:.3g} N m)"
+                                    if top > lim else "")
+    ep = np.asarray(traj["endpoint"], float)
     for j, lab in enumerate("xy"):
-        ax[1, 1].plot(t, traj["endpoint"][:, j], f"C{j}", label=lab)
-        ax[1, 1].axhline(target[j], color=f"C{j}", ls=":", lw=1, label=f"{lab}_d")
-    labels = [("joint angle [rad]", "angles wrapped to (-pi, pi] (dotted: targets)"), ("joint velocity [rad/s]", "velocities"),
-              ("torque [N m]", "active torques"), ("endpoint [m]", "endpoint (dotted: target)")]
-    for a, (yl, tt) in zip(ax.flat, labels):
-        if np.isfinite(t_switch):
-            a.axvline(t_switch, color="k", ls="--", lw=1, label="stage switch")
-        a.set_ylabel(yl)
-        a.set_title(tt, fontsize=10)
-        a.legend(fontsize=7, loc="best")
+        _band(a_xy, t, ep[:, j], f"C{j}", lab)
+        a_xy.axhline(target[j], color=f"C{j}", ls=":", lw=1, label=f"{lab}_d")
+    # errors on a log scale with the tolerance
+    err = np.abs(_wrap(q - q_d[None]))
+    tol = float(tol_q) if tol_q is not None and np.isfinite(tol_q) else 1e-3
+    floor = tol * 1e-7
+    a_err.set_yscale("log")
+    for i in range(n):
+        _band(a_err, t, err[:, i], f"C{i}", f"|q{i + 1} - q{i + 1}d|", log=floor)
+    if tol_q is not None and np.isfinite(tol_q):
+        a_err.axhline(tol_q, color="r", ls="--", lw=1.2, label=f"tol_q = {tol_q:g} rad")
+    a_err.set_ylim(floor, 1e3)  # wrapped errors are <= pi; the top decades hold the legend
+    final = ", ".join(f"{e:.2g}" for e in err[-1])
+    err_title = f"angle errors, wrapped (final: {final} rad; floor {floor:g})" + (f"; {status}" if status else "")
+
+    events = [(t1, "tab:green", ":", "t1 (S_a reached)"), (t_switch, "k", "--", "stage switch"),
+              (t_converged, "tab:green", "-", "t_converged")]
+    shaded = False
+    for a in panels:
+        shaded = _steering_spans(a, t, traj.get("mode")) or shaded
+        for tv, c, ls, lab in events:
+            if tv is not None and np.isfinite(tv):
+                a.axvline(tv, color=c, ls=ls, lw=1.2, label=lab if a is a_err else None)
         a.grid(alpha=0.3)
-    for a in ax[1]:
-        a.set_xlabel("t [s]")
+    for a, yl, tt in ((a_q, "angle [rad]", q_title), (a_v, "velocity [rad/s]", v_title),
+                      (a_tau, "torque [N m]", tau_title), (a_xy, "endpoint [m]", "endpoint (dotted: target)"),
+                      (a_err, "|error| [rad]", err_title)):
+        a.set_ylabel(yl)
+        a.set_title(tt, fontsize=9)
+        handles, labels = a.get_legend_handles_labels()
+        if a is a_q and a_spin is not None:
+            h2, l2 = a_spin.get_legend_handles_labels()
+            handles, labels = handles + h2, labels + l2
+        if a is a_err and shaded:
+            from matplotlib.patches import Patch
+
+            handles.append(Patch(color="tab:blue", alpha=0.15, label="stage 2 (shaded)"))
+            labels.append("stage 2 (shaded)")
+        a.legend(handles, labels, fontsize=7, loc="upper right", ncol=2 if a is not a_err else 5,
+                 framealpha=0.85)
+    a_xy.set_xlabel("t [s]")
+    a_tau.set_xlabel("t [s]")
+    a_err.set_xlabel("t [s]")
+    a_q.set_xlim(t[0], t[-1])
     fig.suptitle(title)
     fig.tight_layout()
     return fig

@@ -91,6 +91,18 @@ def status_counts(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"status": names, "count": c, "fraction": frac})
 
 
+def completeness(df: pd.DataFrame, manifest: dict) -> str | None:
+    """``"incomplete: N of M rows (sweep status 'running')"`` when the sweep in ``manifest``
+    did not finish (status not complete, or fewer rows than it defines); ``None`` when it did."""
+    total = manifest.get("rows")
+    status = manifest.get("status", "unknown")
+    n = len(df)
+    if status == "complete" and (total is None or n >= int(total)):
+        return None
+    of = f" of {int(total)}" if total is not None else ""
+    return f"incomplete: {n}{of} rows (sweep status '{status}')"
+
+
 def _finite(values) -> np.ndarray:
     a = np.asarray(values, dtype=float)
     return a[np.isfinite(a)]
@@ -118,10 +130,47 @@ def _no_data(ax, what: str = "no data"):
     ax.text(0.5, 0.5, what, ha="center", va="center", transform=ax.transAxes, fontsize=12, color="0.4")
 
 
+_UNITS = {"dist": "N m", "dist_t0": "s", "model_error": "1, relative", "steer_start": "0/1"}
+
+
+def axis_unit(name: str) -> str:
+    """Unit of a sweep axis for labels: ``rad``, ``rad/s``, ``N m``, ``1`` (dimensionless)..."""
+    from .params import BY_NAME
+
+    base = name.split("_")[0] if name[:2] in ("P_", "D_") else name
+    if base in BY_NAME:
+        p = BY_NAME[base]
+        return "0/1" if p.kind == "switch" else (p.unit or "1")
+    if name.startswith("qd0_"):
+        return "rad/s"
+    if name.startswith("q0_"):
+        return "rad"
+    if name.startswith("model_error"):
+        return "1, relative"
+    return _UNITS.get(name, "")
+
+
+def _ci_ylim(tables) -> tuple[float, float]:
+    """A y-range holding every rate and its CI, padded, within [-0.02, 1.02]."""
+    lo = min((float(np.nanmin(t["lo"])) for t in tables if len(t)), default=0.0)
+    hi = max((float(np.nanmax(t["hi"])) for t in tables if len(t)), default=1.0)
+    pad = max(0.08 * (hi - lo), 0.005)
+    return max(lo - pad, -0.02), min(hi + pad, 1.02)
+
+
 def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
-    """One panel per sweep axis: success rate with Wilson 95 % error bars."""
+    """One panel per sweep axis: success rate with Wilson 95 % error bars.
+
+    The y-axis (in %, shared by the panels) spans the rates and their intervals, not always
+    0-100 %; x-labels carry the axis's unit (:func:`axis_unit`).
+    """
+    from matplotlib.ticker import PercentFormatter
+
     axes = list(axes)
     df = _checked(df, axes)
+    tables = {name: success_by_axis(df, name, bins) for name in axes}
+    tables = {name: t[t["n"] > 0] for name, t in tables.items()}
+    ylim = _ci_ylim(tables.values())
     n = max(len(axes), 1)
     ncol = min(n, 3)
     nrow = -(-n // ncol)
@@ -131,13 +180,14 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
     if not axes:
         _no_data(panels[0, 0], "no sweep axes")
     for a, name in zip(panels.flat, axes):
-        t = success_by_axis(df, name, bins)
-        t = t[t["n"] > 0]
+        t = tables[name]
         binned = len(t) and df[name].nunique() > bins
         a.set_title(f"success vs {name}" + (f" ({bins} bins)" if binned else ""), fontsize=10)
-        a.set_xlabel(name)
+        unit = axis_unit(name)
+        a.set_xlabel(f"{name} [{unit}]" if unit else name)
         a.set_ylabel("success rate")
-        a.set_ylim(-0.03, 1.03)
+        a.set_ylim(*ylim)
+        a.yaxis.set_major_formatter(PercentFormatter(1.0, decimals=None))
         a.grid(alpha=0.3)
         if t.empty:
             _no_data(a)
@@ -146,7 +196,8 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
         a.errorbar(t[name], t["rate"], yerr=yerr, fmt="o-", ms=4, capsize=3, lw=1)
         a.xaxis.set_major_locator(plt.MaxNLocator(5))
         a.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useOffset=False)
-    fig.suptitle(f"Success rate (status = converged) by sweep axis\n95 % Wilson CI; {len(df)} rows", fontsize=11)
+    fig.suptitle(f"Success rate (status = converged) by sweep axis\n95 % Wilson CI; {len(df)} rows"
+                 + ("; y-axis zoomed to the rates and their CIs" if ylim[1] - ylim[0] < 0.9 else ""), fontsize=11)
     fig.tight_layout()
     return fig
 
@@ -244,13 +295,18 @@ def _checked(df: pd.DataFrame, axes) -> pd.DataFrame:
     return df.assign(**{c: pd.Series(dtype=object if c == "status" else float) for c in missing})
 
 
-def report_markdown(df: pd.DataFrame, axes, bins: int = 10, images=()) -> str:
-    """The Markdown summary of :func:`robustness_report` (``images``: (title, file) pairs)."""
+def report_markdown(df: pd.DataFrame, axes, bins: int = 10, images=(), incomplete: str | None = None) -> str:
+    """The Markdown summary of :func:`robustness_report` (``images``: (title, file) pairs;
+    ``incomplete``: the line of :func:`completeness`, put at the top)."""
     df = _checked(df, axes)
     n, k = len(df), int(_success(df).sum())
     lo, hi = wilson_interval(k, n)
     rate = k / n if n else float("nan")
-    md = ["# Monte Carlo robustness report", "",
+    md = ["# Monte Carlo robustness report", ""]
+    if incomplete:
+        md += [f"> **{incomplete}**: every number below is over the finished rows only; re-run the "
+               "sweep command on the same folder to finish it, then the report.", ""]
+    md += [
           f"- trajectories: {n}",
           f"- sweep axes: {', '.join(axes) if axes else 'none'}",
           f"- success (status = converged): {k} of {n} = {_fmt(rate)} "
@@ -267,11 +323,13 @@ def report_markdown(df: pd.DataFrame, axes, bins: int = 10, images=()) -> str:
     return "\n".join(md)
 
 
-def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10) -> dict:
+def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10, incomplete: str | None = None) -> dict:
     """Write the robustness report of a sweep into ``out_dir`` (created if needed).
 
     Files: ``success_by_<axis>.csv`` per axis, ``status_counts.csv``, ``success_by_axis.png``,
-    ``ecdfs.png``, ``status.png`` and ``report.md``. **Returns** ``{file name: Path}``.
+    ``ecdfs.png``, ``status.png`` and ``report.md``. ``incomplete``: the line of
+    :func:`completeness` for an unfinished sweep (top of report.md and the figure titles).
+    **Returns** ``{file name: Path}``.
     """
     axes = list(axes)
     df = _checked(df, axes)
@@ -289,8 +347,10 @@ def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10) -> dict:
     figures = [("success rate by axis", "success_by_axis.png", plot_success_by_axis(df, axes, bins)),
                ("ECDFs", "ecdfs.png", plot_ecdfs(df)), ("status counts", "status.png", plot_status(df))]
     for _, name, fig in figures:
+        if incomplete:
+            fig.text(0.01, 0.995, incomplete, ha="left", va="top", fontsize=9, color="tab:red")
         fig.savefig(put(name), dpi=110)
         plt.close(fig)
-    md = report_markdown(df, axes, bins, images=[(t, name) for t, name, _ in figures])
+    md = report_markdown(df, axes, bins, images=[(t, name) for t, name, _ in figures], incomplete=incomplete)
     put("report.md").write_text(md)
     return paths

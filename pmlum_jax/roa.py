@@ -294,7 +294,10 @@ def _eta_label(e1, e2) -> str:
 def summarize_roa(df: pd.DataFrame) -> pd.DataFrame:
     """Per (eta1, eta2): cells, admissible fraction, the outcome fractions of the admissible
     cells (converged, failed, still steering at the horizon), held (still in tolerance at
-    t_final), median cycles of the converged cells and the unresolved cells (T < 20 dt)."""
+    t_final), median cycles of the converged cells and the unresolved cells (T < 20 dt).
+
+    A group without admissible cells (a grid too coarse to hit S_b) has ``admissible = 0``
+    and NaN (undefined, not zero) fractions and median; ``pmlum roa`` warns about it."""
     rows = []
     for (e1, e2), g in df.groupby(["eta1", "eta2"], sort=False):
         adm = g[g["admissible"]]
@@ -348,9 +351,26 @@ def summarize_one_cycle(df: pd.DataFrame, resolved_only=True) -> pd.DataFrame:
 
 # ----------------------------------------------------------------------------- figures
 
-GREY, FAILED, STEERING = "#cfcfcf", "#7a0010", "#f28e2b"
-STATUS_COLORS = {"converged": "#2ca02c", "timeout": STEERING, "steering_failed": "#d62728",
-                 "diverged": "#7f007f", "not_switched": GREY}
+# "failed" is a clear red, far from both ends of viridis (dark purple, yellow) used for the cycles
+GREY, FAILED, STEERING = "#cfcfcf", "#e31a1c", "#f28e2b"
+STATUS_COLORS = {"converged": "#2ca02c", "timeout": STEERING, "steering_failed": FAILED,
+                 "diverged": "#6a3d9a", "not_switched": GREY}
+# the categories of value="status": the outcome of the criterion (as in the titles), with the
+# converged cells split by whether they are still in tolerance at the horizon
+OUTCOME_COLORS = {"converged, held to the horizon": "#1b7837",
+                  "converged, drifted out by the horizon": "#a6dba0",
+                  "failed": FAILED, "still steering at the horizon": STEERING, "diverged": "#6a3d9a"}
+
+
+def outcome_category(g: pd.DataFrame) -> pd.Series:
+    """The ``value="status"`` category of each cell (a key of :data:`OUTCOME_COLORS`, or NaN
+    for a cell that is not admissible / never switched)."""
+    held = g["held"].fillna(False).astype(bool) if "held" in g else g["status"].eq("converged")
+    cat = np.select([~g["admissible"].astype(bool), g["converged"].astype(bool) & held, g["converged"].astype(bool),
+                     g["status"].eq("diverged"), g["outcome"].eq("still_steering")],
+                    ["", "converged, held to the horizon", "converged, drifted out by the horizon",
+                     "diverged", "still steering at the horizon"], "failed")
+    return pd.Series(np.where(cat == "", None, cat), index=g.index, dtype=object)
 
 
 def _edges(x) -> np.ndarray:
@@ -401,9 +421,11 @@ def _unresolved_dots(ax, g, x, y, handles):
 def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None):
     """Heatmap of the outcome over (q2^0, v0) (or two initial angles), one panel per eta pair.
 
-    ``value``: ``"cycles"`` (n_cycles of the converged cells; failed cells dark red, cells
+    ``value``: ``"cycles"`` (n_cycles of the converged cells; failed cells red, cells
     still steering at the horizon orange), ``"log10_error"`` (log10 final PL error of the
-    admissible cells) or ``"status"`` (the sweep status). Non-admissible cells are grey, the
+    admissible cells) or ``"status"`` (the outcome of the criterion, :func:`outcome_category`:
+    converged cells dark green if still in tolerance at the horizon, light green if they
+    drifted out after converging; failed red, still steering orange, diverged purple). Non-admissible cells are grey, the
     S_b region (eq. 45) is outlined in black, q2d dashed blue, the quadrant edges 0, +-pi/2,
     +-pi dotted, cells whose first cycle has fewer than 20 steps dotted. ``zoom`` limits the
     axes to the admissible cells. A frame of :func:`initial_angle_map` is drawn over its two
@@ -437,11 +459,13 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
             im = _mesh(ax, g, x, y, np.where(adm, err, np.nan), cmap="magma_r")
             fig.colorbar(im, ax=ax, label="log10 |PL error| at the horizon [rad]")
         else:
-            names = list(STATUS_COLORS)
-            code = g["status"].map({s: k for k, s in enumerate(names)}).to_numpy(float)
-            _mesh(ax, g, x, y, code, cmap=ListedColormap(list(STATUS_COLORS.values())),
+            names = list(OUTCOME_COLORS)
+            cat = outcome_category(g)
+            code = cat.map({s: k for k, s in enumerate(names)}).to_numpy(float)
+            _mesh(ax, g, x, y, code, cmap=ListedColormap(list(OUTCOME_COLORS.values())),
                   vmin=-0.5, vmax=len(names) - 0.5)
-            handles = [Patch(color=c, label=s) for s, c in STATUS_COLORS.items()]
+            counts = cat.value_counts()
+            handles += [Patch(color=c, label=f"{s} ({int(counts.get(s, 0))})") for s, c in OUTCOME_COLORS.items()]
         if pl:
             xe, ye = _edges(g[x]), _edges(g[y])
             Q, V = np.meshgrid(np.linspace(xe[0], xe[-1], 2000), np.linspace(ye[0], ye[-1], 400))
