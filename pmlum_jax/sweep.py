@@ -125,7 +125,7 @@ def load_definition(source, base=None) -> dict:
     try:
         n_steps_for(run["t_final"], run["dt"])
     except ValueError as e:
-        fail("run.t_final", str(e))
+        raise UserError(f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")) from None
     d["run"] = run
 
     base = raw.get("base", {})
@@ -556,15 +556,26 @@ def run_sweep(definition, out=None, *, chunk_size=None, scheduler=None, executor
             done[i] = frame
         bar.update(len(frame))
 
-    if executor == "local":
-        for i in pending:
-            finish(i, run_chunk(d, rows.loc[chunks[i]]))
-    else:
-        _run_dask(d, rows, chunks, pending, scheduler, finish)
+    try:
+        if executor == "local":
+            for i in pending:
+                finish(i, run_chunk(d, rows.loc[chunks[i]]))
+        else:
+            _run_dask(d, rows, chunks, pending, scheduler, finish)
+    except KeyboardInterrupt:  # finished chunks are on disk; the one in flight is dropped
+        bar.close()
+        if out is not None:
+            for tmp in (out / "chunks").glob(f".chunk_*.{os.getpid()}.tmp"):
+                tmp.unlink(missing_ok=True)
+            rows_done = sum(len(c) for i, c in enumerate(chunks) if _chunk_path(out, i).exists())
+            manifest.update(status="interrupted", rows_done=rows_done, wall_s=round(time.time() - t_start, 3),
+                            interrupted=time.strftime("%Y-%m-%dT%H:%M:%S"))
+            _write_json(manifest, out / "manifest.json")
+        raise
     bar.close()
     if out is None:
         return pd.concat([done[i] for i in sorted(done)], ignore_index=True)
-    manifest.update(status="complete", wall_s=round(time.time() - t_start, 3),
+    manifest.update(status="complete", wall_s=round(time.time() - t_start, 3), rows_done=len(rows),
                     rows_computed=len(rows) - skipped, rows_skipped=skipped)
     _write_json(manifest, out / "manifest.json")
     return load_results(out)[0]

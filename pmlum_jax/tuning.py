@@ -371,7 +371,8 @@ class TuneResult:
     params: ``P``, ``D`` (lists, one per active link) and, if tuned, ``eta1``, ``eta2``.
     history: total loss per iteration (before each update), terms: the three terms per
     iteration, path: the parameters per iteration (before each update), initial: the
-    parameters tuning started from.
+    parameters tuning started from. final_loss, final_terms: the loss and its terms at
+    ``params`` (after the last update: what ``tuned.toml`` holds), evaluated once more.
     """
 
     params: dict
@@ -388,6 +389,8 @@ class TuneResult:
     sampling: Sampling
     options: dict
     comparison: object = None  # a pandas DataFrame once :func:`compare` ran
+    final_loss: float = math.nan
+    final_terms: dict | None = None
 
     def toml(self) -> str:
         """The ``[base]`` table that ``pmlum simulate --params`` reads."""
@@ -413,23 +416,36 @@ class TuneResult:
         from .plots import plt
 
         fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.4), gridspec_kw=dict(width_ratios=[3, 2]))
-        it = np.arange(len(self.history))
+        # iteration k: the parameters before update k; the last point (k = iters) is the
+        # parameters after the final update, those written to tuned.toml, and their loss
+        last = math.isfinite(self.final_loss) and self.final_terms is not None
+        hist = np.append(self.history, self.final_loss) if last else np.asarray(self.history)
+        terms = {k: np.append(v, self.final_terms[k]) if last else np.asarray(v) for k, v in self.terms.items()}
+        it = np.arange(len(hist))
         for k, v in self.path.items():
             v = np.asarray(v)
+            if last:
+                v = np.concatenate([v, np.asarray(self.params[k], float).reshape((1,) + v.shape[1:])])
             cols = [v] if v.ndim == 1 else ([v[:, 0]] if self.shared else list(v.T))
             for i, y in enumerate(cols):
-                bx.plot(it, y, ls="--" if k.startswith("eta") else "-",
-                        label=k if len(cols) == 1 else f"{k}{i + 1}")
+                (line,) = bx.plot(it, y, ls="--" if k.startswith("eta") else "-",
+                                  label=k if len(cols) == 1 else f"{k}{i + 1}")
+                if last:
+                    bx.plot(it[-1], y[-1], "o", color=line.get_color(), ms=5)
         bx.set_xlabel("Adam iteration")
         bx.set_ylabel("parameter value")
         bx.set_title("parameters")
         bx.grid(True, alpha=0.3)
+        if last:
+            bx.plot([], [], "ko", ms=5, label="tuned.toml")
         bx.legend(fontsize=8)
-        ax.semilogy(it, self.history, "k", lw=2, label="total")
-        ax.semilogy(it, self.terms["itse"], label="(a) stage-1 ITSE")
-        ax.semilogy(it, self.cfg.w_tau * self.terms["effort"], label="(b) w_tau * effort")
-        ax.semilogy(it, self.cfg.w_pl * self.terms["pl"], label="(c) w_pl * PL error after K cycles")
-        ax.set_xlabel("Adam iteration")
+        ax.semilogy(it, hist, "k", lw=2, label="total")
+        ax.semilogy(it, terms["itse"], label="(a) stage-1 ITSE")
+        ax.semilogy(it, self.cfg.w_tau * terms["effort"], label="(b) w_tau * effort")
+        ax.semilogy(it, self.cfg.w_pl * terms["pl"], label="(c) w_pl * PL error after K cycles")
+        if last:
+            ax.semilogy(it[-1], hist[-1], "ko", ms=6, label=f"tuned.toml: {hist[-1]:.4g}")
+        ax.set_xlabel("Adam iteration (last point: after the final update)")
         ax.set_ylabel("training loss (batch mean)")
         ax.set_title(f"pmlum tune {self.preset} case {self.case}: "
                      f"{'shared' if self.shared else 'per-joint'} gains"
@@ -510,7 +526,9 @@ def tune(preset="AAP1", case="A", *, iters=150, batch=16, seed=0, shared=True, t
         for k in terms_hist:
             terms_hist[k].append(float(terms[k]))
         bar.set_postfix(loss=f"{hist[-1]:.4g}")
-    if not np.all(np.isfinite(hist)):
+    (final_val, final_terms), _ = loss_and_grad(raw, cfg, prob, cond)  # the loss of what is returned
+    hist_all = hist + [float(final_val)]
+    if not np.all(np.isfinite(hist_all)):
         raise ValueError("tuning diverged (non-finite loss); try a smaller --lr")
     return TuneResult(params=_to_python(constrain(raw, m)), initial=initial, history=np.asarray(hist),
                       terms={k: np.asarray(v) for k, v in terms_hist.items()},
@@ -518,7 +536,8 @@ def tune(preset="AAP1", case="A", *, iters=150, batch=16, seed=0, shared=True, t
                       preset=c["meta"]["preset"], case=c["meta"]["case"], shared=shared,
                       tune_eta=tune_eta, seed=seed, cfg=cfg, sampling=sampling,
                       options=dict(sb_margin=sb_margin, link_m_feedback=link_m_feedback,
-                                   eta=tuple(eta), batch=batch, iters=iters, lr=lr, lr_eta=lr_eta))
+                                   eta=tuple(eta), batch=batch, iters=iters, lr=lr, lr_eta=lr_eta),
+                      final_loss=float(final_val), final_terms={k: float(final_terms[k]) for k in terms_hist})
 
 
 def _to_python(p: dict) -> dict:

@@ -122,20 +122,29 @@ def _print_metrics(m: dict):
 def cmd_simulate(a):
     import pandas as pd
 
+    from .. import __version__
+    from ..io import prepare_out_dir, write_json
     from ..plots import plot_trajectory
-    from ..simulation import simulate
+    from ..simulation import n_steps_for, simulate
 
+    try:  # the horizon first: a t_final that is not a whole number of steps is refused
+        n_steps = n_steps_for(a.t_final, a.dt)
+    except UserError as e:
+        raise UserError(str(e).replace("'t_final'", "'--t-final'").replace("'dt'", "'--dt'")) from None
     scn, meta = case_from_args(a)
+    out = prepare_out_dir(a.out if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}"),
+                          overwrite=a.overwrite)
     res = simulate(scn, a.t_final)
-    out = Path(a.out) if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}")
-    out.mkdir(parents=True, exist_ok=True)
     m = res.metrics
     print(f"{meta['preset']} case {meta['case']}  (paper t1 = {meta['paper_t1']} s, q_d from {meta['q_d_source']})")
     _print_metrics(m)
     summary = dict(m, preset=meta["preset"], case=meta["case"], paper_t1=meta["paper_t1"],
-                   q_d=[float(x) for x in np.asarray(scn.q_d)], target=meta["target"],
-                   q_d_source=meta["q_d_source"], t_final=a.t_final, dt=a.dt)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+                   q_d=np.asarray(scn.q_d), target=meta["target"], q_d_source=meta["q_d_source"],
+                   t_final=a.t_final, dt=a.dt, n_steps=n_steps,
+                   settings=_resolved_settings(a, scn, meta, n_steps),
+                   options={k: v for k, v in vars(a).items() if k != "func"},
+                   pmlum_jax_version=__version__)
+    write_json(summary, out / "summary.json")
     tr = res.trajectory
     cols = {"t": tr["t"], "mode": tr["mode"]}
     for name in ("q", "qd", "tau"):
@@ -144,9 +153,40 @@ def cmd_simulate(a):
     cols["x"], cols["y"] = tr["endpoint"][:, 0], tr["endpoint"][:, 1]
     pd.DataFrame(cols).to_parquet(out / "trajectory.parquet", index=False)
     fig = plot_trajectory(tr, np.asarray(scn.q_d), meta["target"], m["t_switch"],
-                          title=f"{meta['preset']} case {meta['case']}: {m['status']}")
+                          title=f"{meta['preset']} case {meta['case']}"
+                                f"{' (' + meta['profile'] + ' profile)' if meta.get('profile') else ''}: "
+                                f"{m['status']}",
+                          t1=m["t1"], t_converged=m["t_converged"], tol_q=float(np.asarray(scn.ctrl.tol_q)),
+                          status=m["status"])
     fig.savefig(out / "trajectory.png", dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
     print(f"wrote {out}/summary.json, trajectory.parquet, trajectory.png")
+
+
+def _resolved_settings(a, scn, meta, n_steps) -> dict:
+    """Everything the run used, resolved (defaults, --params, profile and flags applied)."""
+    from .. import __version__
+    from ..params import BY_NAME
+
+    ctrl = {}
+    for k, v in scn.ctrl._asdict().items():
+        v = np.asarray(v)
+        p = BY_NAME.get(k)
+        ctrl[k] = bool(v) if p is not None and p.kind == "switch" else v
+    arm = scn.arm._asdict() if hasattr(scn.arm, "_asdict") else {}
+    s = dict(preset=meta["preset"], case=meta["case"])
+    profile = meta.get("profile") or getattr(a, "profile", None)
+    if profile is not None:
+        s["profile"] = profile
+    s.update(q0=np.asarray(scn.q0), qd0=np.asarray(scn.qd0), q_d=np.asarray(scn.q_d),
+             q_d_source=meta["q_d_source"], target=meta["target"], **ctrl,
+             dist=np.asarray(scn.dist), dist_t0=np.asarray(scn.dist_t0), dist_joints=a.dist_joints,
+             dt=a.dt, t_final=a.t_final, n_steps=n_steps, float32=bool(a.float32),
+             params_file=a.params, arm={k: np.asarray(v) for k, v in arm.items()},
+             pmlum_jax_version=__version__)
+    return s
 
 
 def cmd_paper(a):
@@ -169,7 +209,9 @@ def register(sub):
     """Add ``pmlum simulate`` and ``pmlum paper`` to the ``pmlum`` subparsers."""
     s = sub.add_parser("simulate", help="run one paper case (with overrides), write summary, trajectory, figure")
     add_case_options(s)
-    s.add_argument("--out", help="output folder (default: a new folder under results/)")
+    s.add_argument("--out", help="output folder (default: a new folder under results/); "
+                   "a folder that holds files is refused unless --overwrite")
+    s.add_argument("--overwrite", action="store_true", help="replace the results in an existing --out folder")
     s.set_defaults(func=cmd_simulate)
     s = sub.add_parser("paper", help="run the paper's 12 cases and write the comparison table")
     s.add_argument("--t-final", type=float, default=150.0)
