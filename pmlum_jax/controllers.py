@@ -29,6 +29,9 @@ class SteerState(NamedTuple):
     A: jnp.ndarray  # its amplitude (eq. 43, or the approach amplitude of §7.2)
     n_cycles: jnp.ndarray  # steering cycles started so far
     n_approach: jnp.ndarray  # approach cycles started so far
+    v_c: jnp.ndarray  # PL velocity at the start of the current cycle
+    dv_pred: jnp.ndarray  # its velocity change predicted by eq. 36 (with ``gain``)
+    gain: jnp.ndarray  # measured / predicted velocity change, learned over cycles (§7.5)
 
 
 def wrap(a):
@@ -166,16 +169,40 @@ def _even_steps(T, dt):
     return 2 * dt * jnp.maximum(1.0, jnp.round(T / (2 * dt)))
 
 
-def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt):
-    """State of a new steering cycle measured at ``(q, qd)`` (Algorithm 2).
+def _gain_N(arm: Arm, st: SteerState):
+    """N of the controller's model, scaled by the learned gain: the velocity change of a cycle
+    is proportional to (A N)^2 (eq. 36)."""
+    return pvp_params(arm).N * jnp.sqrt(st.gain)
+
+
+def _predicted_dv(N, A, T, q20):
+    """Velocity change of one cycle by eq. 36."""
+    return (A * N) ** 2 * T**3 * sincos(2 * q20)[0] / (64 * jnp.pi**2)
+
+
+def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt):
+    """State of a new steering cycle from the PL state ``(q20, v0)`` (Algorithm 2).
 
     The period (eq. 41) is rounded by :func:`_even_steps`; the amplitude (eq. 43) is computed
-    from the rounded period.
+    from the rounded period, with N scaled by the learned gain (:func:`learned_gain`).
     """
-    q20, v0 = wrap(q[-1]), qd[-1]
-    T = _even_steps(steering_period(cp, q20, v0, q_d[-1]), dt)
-    A = steering_amplitude(cp, pvp_params(arm).N, T, q20, v0)
-    return st._replace(mode=jnp.full_like(st.mode, STEER), t_c=t, T=T, A=A, n_cycles=st.n_cycles + 1)
+    q20 = wrap(q20)
+    T = _even_steps(steering_period(cp, q20, v0, q2d), dt)
+    N = _gain_N(arm, st)
+    A = steering_amplitude(cp, N, T, q20, v0)
+    return st._replace(mode=jnp.full_like(st.mode, STEER), t_c=t, T=T, A=A, n_cycles=st.n_cycles + 1,
+                       v_c=v0, dv_pred=_predicted_dv(N, A, T, q20))
+
+
+def learned_gain(cp: ControlParams, st: SteerState, v):
+    """The gain after a cycle that ended at PL velocity ``v`` (§7.5).
+
+    With ``adapt``, the ratio of the measured to the predicted velocity change multiplies the
+    gain (clipped to [1/4, 4]); cycles that predicted almost no change leave it alone.
+    """
+    ratio = (v - st.v_c) / jnp.where(st.dv_pred != 0, st.dv_pred, 1.0)
+    ok = (cp.adapt > 0) & (jnp.abs(st.dv_pred) > 1e-3 * jnp.abs(st.v_c) + 1e-12) & (ratio > 0)
+    return jnp.where(ok, jnp.clip(st.gain * ratio, 0.25, 4.0), st.gain)
 
 
 def _to_quadrant_edge(q, direction):
@@ -203,37 +230,57 @@ def approach_push(cp: ControlParams, q2, v, q2d):
     least (inside the S_b strip: if it reaches q2d within ``approach_wait``), else it is
     pushed along ``-d`` into the feeder quadrant behind it, like a PL at rest or moving
     along ``-d`` slower than ``approach_v``. A cycle starts only with room for it in the
-    quadrant. Returns ``(push, dv)``.
+    quadrant and, unless the PL is almost at rest, away from the quadrant edges
+    (``|sin 2q| >= APPROACH_SIN_MIN``), where a cycle can do little. Returns ``(push, dv)``.
     """
     q2, q2d = wrap(q2), wrap(q2d)
     E = jnp.where(q2d >= 0, jnp.pi / 2, -jnp.pi / 2)
     d = jnp.where(q2d >= E, 1.0, -1.0)
     vd, va = v * d, cp.approach_v
-    feeder = jnp.where(sincos(2 * q2)[0] >= 0, 1.0, -1.0) == d
+    s2 = sincos(2 * q2)[0]
+    feeder = jnp.where(s2 >= 0, 1.0, -1.0) == d
     fast = vd > 2 * va
     coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
     coast_on = (vd >= va / 2) | (_to_quadrant_edge(q2, d) <= cp.approach_wait * vd)
     forward = jnp.where(feeder, vd < va, fast)  # aim at +approach_v along d
     backward = ~feeder & ~fast & jnp.where(vd > 0, ~jnp.where(s_b(q2, v, q2d), coast_q2d, coast_on), -vd < va)
     room = (v == 0) | (_to_quadrant_edge(q2, jnp.sign(v)) >= jnp.abs(v) * approach_period(cp, v))
-    return (forward | backward) & room, jnp.where(forward, d, -d) * va - v
+    effective = (jnp.abs(s2) >= APPROACH_SIN_MIN) | (jnp.abs(v) < va / 10)  # not at an edge, or stalled
+    return (forward | backward) & room & effective, jnp.where(forward, d, -d) * va - v
 
 
-def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, dv, dt):
+def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt):
     """State of an approach cycle that changes the PL velocity by about ``dv`` (§7.2).
 
     Period :func:`approach_period` (rounded by :func:`_even_steps`); amplitude from eq. 36
     solved for A, with ``|sin 2q|`` floored at :data:`APPROACH_SIN_MIN` so that A stays
     bounded near the quadrant edges, and capped at ``A_max``.
     """
-    T = _even_steps(approach_period(cp, qd[-1]), dt)
-    s2 = jnp.maximum(jnp.abs(sincos(2 * wrap(q[-1]))[0]), APPROACH_SIN_MIN)
-    A = 8 * jnp.pi / (pvp_params(arm).N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2))
-    return st._replace(mode=jnp.full_like(st.mode, APPROACH), t_c=t, T=T, A=jnp.minimum(A, cp.A_max),
-                       n_approach=st.n_approach + 1)
+    T = _even_steps(approach_period(cp, v), dt)
+    q2 = wrap(q2)
+    s2 = jnp.maximum(jnp.abs(sincos(2 * q2)[0]), APPROACH_SIN_MIN)
+    N = _gain_N(arm, st)
+    A = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
+    return st._replace(mode=jnp.full_like(st.mode, APPROACH), t_c=t, T=T, A=A, n_approach=st.n_approach + 1,
+                       v_c=v, dv_pred=_predicted_dv(N, A, T, q2))
 
 
-def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt):
+def settled_pl(cp: ControlParams, q, qd, q_d, Mp):
+    """The PL angle and velocity it will have once the active links are at rest at their
+    targets (§7.5), to first order in their errors: the passive row conserves
+    ``p = sum_j M_pj qd_j`` while the links move, so ``v_s = p / M_pp`` and each link moved by
+    ``-e_j`` shifts the PL by ``(M_pj / M_pp) e_j``. ``Mp``: the passive row of M. Without
+    ``settled`` (the paper), the PL state as measured.
+    """
+    m = q.shape[0] - 1
+    c = [Mp[j] / Mp[m] for j in range(m)]
+    on = cp.settled > 0
+    q2 = q[m] + jnp.where(on, sum(c[j] * (q[j] - q_d[j]) for j in range(m)), 0.0)
+    v = qd[m] + jnp.where(on, sum(c[j] * qd[j] for j in range(m)), 0.0)
+    return q2, v
+
+
+def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp):
     """Switching logic at a step boundary (S_1 = S_a and S_b; Algorithm 2; §7.1-7.2).
 
     STAGE1 -> STEER when S_a holds and S_b holds with the margin (and, with ``approach``,
@@ -246,21 +293,23 @@ def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt):
     q2d is steered again (a cycle if S_b holds, else STAGE1).
     """
     q2d = q_d[-1]
-    e, v = wrap(q[-1] - q2d), qd[-1]
+    q2, v = settled_pl(cp, q, qd, q_d, Mp)
+    e = wrap(q2 - q2d)
+    cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
+    st = st._replace(gain=jnp.where(cycle_end, learned_gain(cp, st, v), st.gain))
     sa = s_a(cp, q, qd, q_d)
-    sb = s_b(q[-1], v, q2d)
+    sb = s_b(q2, v, q2d)
     approach_on = cp.approach > 0
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > 2 * cp.approach_v)
-    switch = (st.mode == STAGE1) & sa & s_b(q[-1], v, q2d, cp.sb_margin) & ~(approach_on & unfit)
-    push, dv = approach_push(cp, q[-1], v, q2d)
+    switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
+    push, dv = approach_push(cp, q2, v, q2d)
     approach = (st.mode == STAGE1) & sa & ~switch & approach_on & push
-    cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
     steer_end = cycle_end & (st.mode == STEER)
     at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
     drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
     steer = switch | (steer_end & ~at_rest & sb) | (drifted & sb)
     new = SteerState(*(jnp.where(steer, a, jnp.where(approach, b, c)) for a, b, c in zip(
-        start_cycle(arm, cp, st, t, q, qd, q_d, dt), approach_cycle(arm, cp, st, t, q, qd, dv, dt), st)))
+        start_cycle(arm, cp, st, t, q2, v, q2d, dt), approach_cycle(arm, cp, st, t, q2, v, dv, dt), st)))
     to_stage1 = (steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb)
     mode = jnp.where(steer_end & at_rest, DONE, jnp.where(to_stage1, STAGE1, new.mode))
     return new._replace(mode=mode)

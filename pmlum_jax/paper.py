@@ -9,13 +9,14 @@ from .controllers import closed_form_t1
 from .sweep import run_sweep
 
 
-def paper_table(t_final=150.0, dt=1e-3, eta=(0.5, 0.5), dist_joints="all", **ctrl) -> pd.DataFrame:
+def paper_table(t_final=150.0, dt=1e-3, dist_joints="all", profile="paper", **ctrl) -> pd.DataFrame:
     """Run all 12 cases (presets x cases A, B, C) on the sweep engine; one row per case.
 
-    ``ctrl``: base options of a sweep definition (``sb_margin``, ``link_m_feedback``, ...).
+    ``profile`` and ``ctrl``: controller parameters as in a sweep's ``[base]`` (``sb_margin``,
+    ``link_m_feedback``, ...); each case keeps the paper's P, D unless ``ctrl`` sets them.
     """
     definition = {"name": "paper", "preset": "AAP1",
-                  "base": dict(ctrl, eta1=eta[0], eta2=eta[1], dist_joints=dist_joints),
+                  "base": dict(ctrl, profile=profile, dist_joints=dist_joints),
                   "run": {"dt": dt, "t_final": t_final, "chunk_size": 4},
                   "axes": {"preset": {"values": list(PAPER)}, "case": {"values": list(CASES)}}}
     df = run_sweep(definition, progress=False)

@@ -67,10 +67,12 @@ CONTROL = (
     _p("P", 1.0, "1/s^2", "stage-1 stiffness gain(s), one value or one per active link (eq. 16)",
        "gains", 0, lo_open=True),
     _p("D", 1.8, "1/s", "stage-1 damping gain(s) (eq. 16)", "gains", 0, lo_open=True),
-    _p("eta1", 0.5, "", "PL angle convergence coefficient per cycle (eqs. 39, 41)", lo=0, hi=1, hi_open=True),
-    _p("eta2", 0.5, "", "PL velocity convergence coefficient per cycle (eqs. 40, 43)", lo=0, hi=1, hi_open=True),
-    _p("e1", 1e-4, "rad", "S_a angle threshold (eq. 21)", lo=0, lo_open=True),
-    _p("e2", 1e-4, "rad/s", "S_a velocity threshold (eq. 21)", lo=0, lo_open=True),
+    _p("eta1", 0.5, "", "PL angle convergence coefficient per cycle (eqs. 39, 41)", lo=0, hi=1, hi_open=True,
+       robust=0.7),
+    _p("eta2", 0.5, "", "PL velocity convergence coefficient per cycle (eqs. 40, 43)", lo=0, hi=1, hi_open=True,
+       robust=0.7),
+    _p("e1", 1e-4, "rad", "S_a angle threshold (eq. 21)", lo=0, lo_open=True, robust=1e-3),
+    _p("e2", 1e-4, "rad/s", "S_a velocity threshold (eq. 21)", lo=0, lo_open=True, robust=1e-3),
     _p("tol_q", 1e-3, "rad", "success tolerance on every joint angle", lo=0, lo_open=True),
     _p("tol_v", 1e-3, "rad/s", "success tolerance on every joint velocity", lo=0, lo_open=True),
     _p("stop_q", 1e-6, "rad", "steering stops at a cycle end with the PL this close to q2d ... (§7.1)",
@@ -90,6 +92,10 @@ CONTROL = (
     _p("approach_T", 2.0, "s", "period of an approach cycle (§7.2)", lo=0, lo_open=True),
     _p("approach_wait", 30.0, "s", "longest drift into S_b (or to q2d inside it) waited for (§7.2)",
        lo=0, lo_open=True),
+    _p("settled", False, "", "judge the PL by the state it will have once the links are at rest at "
+       "their targets (first order, §7.5)", "switch", robust=True),
+    _p("adapt", False, "", "learn the ratio of measured to predicted velocity change of a cycle (eq. 36) "
+       "and scale the next amplitude by it (§7.5)", "switch", robust=True),
     _p("dob_tau", 0.0, "s", "time constant of the disturbance observer on the active joints; 0 = off (§7.3)",
        lo=0, robust=0.5),
 )

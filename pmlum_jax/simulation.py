@@ -19,7 +19,7 @@ import numpy as np
 from . import controllers as C
 from .integrator import rk4_step
 from .errors import UserError
-from .model import Arm, endpoint, mass_bias_terms, relative_trig, solve_terms
+from .model import Arm, endpoint, mass_and_bias, mass_bias_terms, relative_trig, solve_terms
 from .params import resolve
 
 STATUSES = ("converged", "not_switched", "steering_failed", "timeout", "diverged")
@@ -66,6 +66,7 @@ class Carry(NamedTuple):
     qd_prev: jnp.ndarray  # active velocities at the previous step start (m,)
     v_prev: jnp.ndarray  # active accelerations commanded there (m,)
     S_prev: jnp.ndarray  # the active inertia there (m, m), controllers.schur_active
+    Mp_prev: jnp.ndarray  # the passive row of the controller's M there (n,)
 
 
 def materialize(tree, token):
@@ -149,9 +150,9 @@ def _state_events(scn: Scenario, c: "Carry", t) -> "Carry":
 def _init(scn: Scenario) -> Carry:
     nan = jnp.full_like(scn.dt, jnp.nan)
     zero_i = jnp.zeros((), jnp.int32)
-    st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i)
-    started = C.start_cycle(controller_arm(scn), scn.ctrl, st, jnp.zeros_like(scn.dt), scn.q0, scn.qd0,
-                            scn.q_d, scn.dt)
+    st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt))
+    started = C.start_cycle(controller_arm(scn), scn.ctrl, st, jnp.zeros_like(scn.dt), scn.q0[-1],
+                            scn.qd0[-1], scn.q_d[-1], scn.dt)
     steer = (scn.steer_start > 0) & C.s_b(scn.q0[-1], scn.qd0[-1], scn.q_d[-1])
     st = C.SteerState(*(jnp.where(steer, a, b) for a, b in zip(started, st)))
     t_sw = jnp.where(steer, 0.0, nan)
@@ -159,7 +160,7 @@ def _init(scn: Scenario) -> Carry:
     zeros = jnp.zeros(m, scn.dt.dtype)
     return Carry(scn.q0, scn.qd0, st, nan, t_sw, nan, nan, jnp.zeros_like(scn.dt), st.A, st.T,
                  jnp.full(2, nan, scn.dt.dtype), jnp.zeros((), bool), zeros, zeros, zeros,
-                 jnp.zeros((m, m), scn.dt.dtype))
+                 jnp.zeros((m, m), scn.dt.dtype), mass_and_bias(controller_arm(scn), scn.q0, scn.qd0)[0][-1])
 
 
 def _step(scn: Scenario, record: bool, token, c: Carry, k):
@@ -178,7 +179,7 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     m = v_end.shape[0]
     d_hat = jnp.where(k > 0, C.observer_update(cp, c.steer, c.d_hat, [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
                                                c.qd_prev, c.qd[:m], c.v_prev, v_end, dt), c.d_hat)
-    st = materialize(C.update_mode(controller_arm(scn), cp, c.steer, t, c.q, c.qd, scn.q_d, dt), token)
+    st = materialize(C.update_mode(controller_arm(scn), cp, c.steer, t, c.q, c.qd, scn.q_d, dt, c.Mp_prev), token)
     switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
     # End of the first cycle: the PL coasts (u = 0) for the part of the step past T.
     late = t - c.steer.t_c - c.steer.T
@@ -197,7 +198,7 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
         T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
         d_hat=d_hat, qd_prev=c.qd[:m], v_prev=jnp.stack(v),
-        S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]),
+        S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]), Mp_prev=jnp.stack(M_ctrl[-1]),
     )
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
     return new, out

@@ -254,7 +254,8 @@ def stage2_cost(cfg: LossConfig, prob: Problem, cp, plant, dist, pl_q, pl_v):
         A = C.steering_amplitude(cp, N, T, q20s, v0s)
         T = jnp.where(valid, T, T_prev)
         A = jnp.where(valid, A, 0.0)
-        st = C.SteerState(jnp.asarray(C.STEER), jnp.zeros(()), T, A, jnp.asarray(1), jnp.asarray(0))
+        st = C.SteerState(jnp.asarray(C.STEER), jnp.zeros(()), T, A, jnp.asarray(1), jnp.asarray(0),
+                          v0s, jnp.zeros(()), jnp.ones(()))
         h = T / cfg.n_sub
 
         def sub(x, k):
