@@ -143,7 +143,9 @@ def cmd_simulate(a):
                    t_final=a.t_final, dt=a.dt, n_steps=n_steps,
                    settings=_resolved_settings(a, scn, meta, n_steps),
                    options={k: v for k, v in vars(a).items() if k != "func"},
-                   pmlum_jax_version=__version__)
+                   pmlum_jax_version=__version__,
+                   null_means="NaN (undefined, e.g. t_converged of a run that did not converge) or inf "
+                              "(A_max: no cap); JSON has neither")
     write_json(summary, out / "summary.json")
     tr = res.trajectory
     cols = {"t": tr["t"], "mode": tr["mode"]}
