@@ -11,6 +11,7 @@ from pmlum_jax.simulation import rollout, rollout_batch
 QD = np.array([1.4290, -1.0792, -1.8458])
 
 
+@pytest.mark.slow
 def test_batch_of_64_equals_64_single_runs():
     rng = np.random.default_rng(0)
     arm = pj.preset("AAP1")

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from pmlum_jax.cli import main
 from pmlum_jax.paper import paper_table
@@ -35,6 +36,7 @@ def test_simulate_bad_input_is_one_line_exit_2(tmp_path, capsys):
         assert field in err and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_paper_table_t1_is_the_closed_form_and_disturbance_blocks_the_switch():
     df = paper_table(t_final=20.0, dt=0.02)
     assert len(df) == 12 and set(df["preset"]) == {"AAP1", "AAP2", "AAAP1", "AAAP2"}

@@ -70,6 +70,7 @@ def one_cycle(eta2, q20, v0, eta1=0.5, dt=1e-3):
     return A, dq_ratio, dv_ratio
 
 
+@pytest.mark.slow
 def test_one_cycle_matches_nilpotent_prediction_for_small_amplitude():
     """Small A and small PL travel (q20 near q2d): eq. 27 holds to 0.2 %, eq. 36 to 1 %.
     At eta2 = 0.5 (A about 20 times larger) the position step is only 0.75 of v0 T: the

@@ -130,6 +130,7 @@ def test_figures_are_written_and_not_blank(roa_frames, one_cycle, tmp_path):
         roa.plot_roa(df, value="nope")
 
 
+@pytest.mark.slow
 def test_cli_writes_tables_figures_and_summary(tmp_path, capsys):
     out = tmp_path / "r"
     rc = main(["roa", "--nq", "24", "--nv", "5", "--vmax", "0.1", "--q2d", "-2.3", "--eta", "0.5", "0.5",

@@ -96,6 +96,7 @@ uniform = [-0.05, 0.05]
     return path
 
 
+@pytest.mark.slow  # the default set resumes after Ctrl-C (test_newcomer)
 def test_kill_and_resume_equals_uninterrupted_run(tmp_path):
     path = _sweep_file(tmp_path)
     full = run_sweep(str(path), tmp_path / "full", progress=False)
@@ -121,6 +122,7 @@ def test_kill_and_resume_equals_uninterrupted_run(tmp_path):
     assert len(run_sweep(str(path), out, progress=False, overwrite=True)) == 48
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore")
 def test_dask_local_cluster_gives_identical_frame(tmp_path):
     path = _sweep_file(tmp_path, n_rows=8)

@@ -72,11 +72,14 @@ def test_adam_lowers_the_training_loss(tuned, problem):
     _, prob, cond = problem
     raw = T.init_raw(tuned.params["P"], tuned.params["D"], 2, shared=False,
                      eta=(tuned.params["eta1"], tuned.params["eta2"]))
-    assert float(T.loss_and_grad(raw, CFG, prob, cond)[0][0]) < h[0]
+    final = float(T.loss_and_grad(raw, CFG, prob, cond)[0][0])
+    assert final < h[0]
+    assert tuned.final_loss == pytest.approx(final, rel=1e-12)  # loss.png's last point: tuned.toml's loss
     assert all(p > 0 for p in tuned.params["P"] + tuned.params["D"])
     assert 0 < tuned.params["eta1"] < 1 and 0 < tuned.params["eta2"] < 1
 
 
+@pytest.mark.slow
 def test_outputs_load_and_simulate(tuned, tmp_path):
     T.compare(tuned, n_eval=2, t_final=5.0, dt=0.02, grid_n=2)
     files = tuned.write(tmp_path / "tune")
