@@ -18,6 +18,7 @@ from .trig import sincos
 
 STAGE1, STEER, DONE, APPROACH = 0, 1, 2, 3
 APPROACH_SIN_MIN = 0.25  # floor on |sin 2q| in the approach amplitude (docs/method.md §7.2)
+APPROACH_FAST = 2.0  # a PL faster than this many approach_v is braked before a switch (§7.2)
 
 
 class SteerState(NamedTuple):
@@ -197,8 +198,9 @@ def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt
 def learned_gain(cp: ControlParams, st: SteerState, v):
     """The gain after a cycle that ended at PL velocity ``v`` (§7.5).
 
-    With ``adapt``, the ratio of the measured to the predicted velocity change multiplies the
-    gain (clipped to [1/4, 4]); cycles that predicted almost no change leave it alone.
+    With ``adapt``, the ratio of the measured to the predicted velocity change of a steering
+    cycle multiplies the gain (clipped to [1/4, 4]); cycles that predicted almost no change
+    leave it alone.
     """
     ratio = (v - st.v_c) / jnp.where(st.dv_pred != 0, st.dv_pred, 1.0)
     ok = (cp.adapt > 0) & (jnp.abs(st.dv_pred) > 1e-3 * jnp.abs(st.v_c) + 1e-12) & (ratio > 0)
@@ -225,7 +227,7 @@ def approach_push(cp: ControlParams, q2, v, q2d):
     only in the direction ``sigma = sign(sin 2q)`` (eq. 36). Where ``sigma = d`` ("feeder"
     quadrants) a cycle speeds the PL along ``d`` up to ``approach_v``, or brakes and
     reverses it. Where ``sigma = -d`` (q2d's quadrant and its opposite) a cycle brakes a PL
-    moving along ``d`` faster than ``2 approach_v`` to ``approach_v``; a slower one coasts if
+    moving along ``d`` faster than ``APPROACH_FAST approach_v`` to ``approach_v``; a slower one coasts if
     it reaches the next quadrant within ``approach_wait`` or moves at ``approach_v / 2`` at
     least (inside the S_b strip: if it reaches q2d within ``approach_wait``), else it is
     pushed along ``-d`` into the feeder quadrant behind it, like a PL at rest or moving
@@ -239,7 +241,7 @@ def approach_push(cp: ControlParams, q2, v, q2d):
     vd, va = v * d, cp.approach_v
     s2 = sincos(2 * q2)[0]
     feeder = jnp.where(s2 >= 0, 1.0, -1.0) == d
-    fast = vd > 2 * va
+    fast = vd > APPROACH_FAST * va
     coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
     coast_on = (vd >= va / 2) | (_to_quadrant_edge(q2, d) <= cp.approach_wait * vd)
     forward = jnp.where(feeder, vd < va, fast)  # aim at +approach_v along d
@@ -253,16 +255,14 @@ def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt
     """State of an approach cycle that changes the PL velocity by about ``dv`` (§7.2).
 
     Period :func:`approach_period` (rounded by :func:`_even_steps`); amplitude from eq. 36
-    solved for A, with ``|sin 2q|`` floored at :data:`APPROACH_SIN_MIN` so that A stays
-    bounded near the quadrant edges, and capped at ``A_max``.
+    solved for A with the model's N (the learned gain is for steering cycles near q2d), with
+    ``|sin 2q|`` floored at :data:`APPROACH_SIN_MIN` so that A stays bounded near the
+    quadrant edges, and capped at ``A_max``.
     """
     T = _even_steps(approach_period(cp, v), dt)
-    q2 = wrap(q2)
-    s2 = jnp.maximum(jnp.abs(sincos(2 * q2)[0]), APPROACH_SIN_MIN)
-    N = _gain_N(arm, st)
-    A = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
-    return st._replace(mode=jnp.full_like(st.mode, APPROACH), t_c=t, T=T, A=A, n_approach=st.n_approach + 1,
-                       v_c=v, dv_pred=_predicted_dv(N, A, T, q2))
+    s2 = jnp.maximum(jnp.abs(sincos(2 * (q2 + v * T / 2))[0]), APPROACH_SIN_MIN)  # at the cycle's mid-angle
+    A = jnp.minimum(8 * jnp.pi / (pvp_params(arm).N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
+    return st._replace(mode=jnp.full_like(st.mode, APPROACH), t_c=t, T=T, A=A, n_approach=st.n_approach + 1)
 
 
 def settled_pl(cp: ControlParams, q, qd, q_d, Mp):
@@ -284,7 +284,8 @@ def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     """Switching logic at a step boundary (S_1 = S_a and S_b; Algorithm 2; §7.1-7.2).
 
     STAGE1 -> STEER when S_a holds and S_b holds with the margin (and, with ``approach``,
-    the PL reaches q2d within ``approach_wait`` at a speed of at most ``2 approach_v``);
+    the PL reaches q2d within ``approach_wait`` at a speed of at most
+    ``APPROACH_FAST approach_v``);
     STAGE1 -> APPROACH when S_a
     holds, S_1 does not and :func:`approach_push` asks for a cycle. At the end of a steering
     cycle the PL is re-measured: at rest at q2d (``stop_q``, ``stop_v``) -> DONE; S_b holds
@@ -296,11 +297,11 @@ def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     q2, v = settled_pl(cp, q, qd, q_d, Mp)
     e = wrap(q2 - q2d)
     cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
-    st = st._replace(gain=jnp.where(cycle_end, learned_gain(cp, st, v), st.gain))
+    st = st._replace(gain=jnp.where(cycle_end & (st.mode == STEER), learned_gain(cp, st, v), st.gain))
     sa = s_a(cp, q, qd, q_d)
     sb = s_b(q2, v, q2d)
     approach_on = cp.approach > 0
-    unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > 2 * cp.approach_v)
+    unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
     push, dv = approach_push(cp, q2, v, q2d)
     approach = (st.mode == STAGE1) & sa & ~switch & approach_on & push
