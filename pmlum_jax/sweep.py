@@ -36,18 +36,20 @@ from .cases import PAPER, disturbance_vector, paper_case
 from .errors import UserError
 from .ik import solve_ik
 from .model import PRESETS, Arm, scale_arm
+from .params import BY_NAME, CONTROL, PROFILES, SCALARS, check_profile, check_values
 from .simulation import STATUSES, cast, make_scenario, n_steps_for, rollout_batch
 
 TOP_KEYS = ("name", "seed", "preset", "arm", "case", "base", "run", "axes")
 RUN_KEYS = {"dt": 0.01, "t_final": 150.0, "chunk_size": 1024, "samples": 1, "float32": False}
-BASE_KEYS = ("q0", "qd0", "q_d", "target", "ik_seed", "P", "D", "eta1", "eta2", "e1", "e2",
-             "tol_q", "tol_v", "sb_margin", "A_max", "link_m_feedback", "period_correction",
-             "dist", "dist_joints", "dist_t0", "steer_start", "q0_signs", "vel_sign")
-CTRL_SCALARS = ("eta1", "eta2", "e1", "e2", "tol_q", "tol_v", "sb_margin", "A_max",
-                "link_m_feedback", "period_correction")
+SCENARIO_KEYS = ("q0", "qd0", "q_d", "target", "ik_seed", "dist", "dist_joints", "dist_t0", "steer_start",
+                 "q0_signs", "vel_sign")
+PARAM_KEYS = ("profile",) + tuple(p.name for p in CONTROL)  # the keys of a parameter file's [base]
+BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS
+CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
+SWITCHES = tuple(p.name for p in CONTROL if p.kind == "switch")
 AXIS_KINDS = ("values", "linspace", "uniform", "normal")
 ARM_FIELDS = ("m", "L", "l", "J")
-METRICS = ("t1", "t_switch", "n_cycles", "t_converged", "final_endpoint_error", "max_abs_tau",
+METRICS = ("t1", "t_switch", "n_cycles", "n_approach", "t_first_entry", "t_converged", "final_endpoint_error", "max_abs_tau",
            "A_first", "T_first", "q_pl_cycle1", "v_pl_cycle1")
 THROUGHPUT_ESTIMATE = 6e6  # trajectory-steps/s, float64, measured by `pmlum bench` on 2 cores
 
@@ -57,8 +59,8 @@ THROUGHPUT_ESTIMATE = 6e6  # trajectory-steps/s, float64, measured by `pmlum ben
 
 def _axis_names(n: int) -> list[str]:
     m = n - 1
-    return (["preset", "case", "P", "D", "dist", "dist_t0", "model_error", "steer_start"]
-            + [f"model_error_{f}" for f in ARM_FIELDS] + list(CTRL_SCALARS)
+    return (list(CATEGORICAL) + ["P", "D", "dist", "dist_t0", "model_error", "steer_start"]
+            + [f"model_error_{f}" for f in ARM_FIELDS] + list(SCALARS)
             + [f"q0_{i}" for i in range(1, n + 1)] + [f"qd0_{i}" for i in range(1, n + 1)]
             + [f"P_{i}" for i in range(1, m + 1)] + [f"D_{i}" for i in range(1, m + 1)])
 
@@ -158,12 +160,16 @@ def load_definition(source, base=None) -> dict:
         if not all(name in _axis_names(n) for n in link_counts):
             fail(f"axes.{name}", f"is not a sweepable parameter; accepted: "
                                  f"{', '.join(_axis_names(min(link_counts)))}")
-    # Build every base once: bad base values and unreachable targets fail here.
+    if "profile" in base:
+        try:
+            check_profile(base["profile"])
+        except UserError as e:
+            fail("base.profile", str(e))
+    # Build every base once: bad base values, contradictions and unreachable targets fail here.
     for p in presets:
-        cases = d["axes"]["case"]["values"] if "case" in d["axes"] else [d["case"]]
-        for c in cases:
+        for c, prof in _base_keys(d):
             try:
-                _base_scenario(d, p, c)
+                _base_scenario(d, p, c, prof)
             except ValueError as e:
                 raise UserError(f"{where}: [base] {e}") from None
     rows = build_rows(d)
@@ -181,11 +187,6 @@ def read_toml(path) -> dict:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"{path}: not valid TOML ({e})") from None
-
-
-PARAM_KEYS = {"P": "P", "D": "D", "eta1": None, "eta2": None, "sb_margin": "sb_margin",
-              "A_max": "a_max", "e1": "e1", "e2": "e2", "tol_q": "tol_q", "tol_v": "tol_v",
-              "link_m_feedback": "link_m_feedback", "period_correction": "period_correction"}
 
 
 def read_params(path) -> dict:
@@ -211,15 +212,15 @@ def _check_axis(name, spec, fail) -> dict:
         fail(key, f"needs exactly one of {', '.join(AXIS_KINDS)}")
     kind = kinds[0]
     v = spec[kind]
-    categorical = name in ("preset", "case")
+    categorical = name in CATEGORICAL
     if categorical and kind != "values":
         fail(key, "takes 'values' only (a list of names)")
     if kind == "values":
         if not isinstance(v, list) or not v:
             fail(f"{key}.values", "must be a non-empty list")
         if categorical:
-            accepted = list(PRESETS) if name == "preset" else ["A", "B", "C"]
-            v = [str(x).upper() for x in v]
+            accepted = CATEGORICAL[name]
+            v = [str(x).lower() if name == "profile" else str(x).upper() for x in v]
             bad = [x for x in v if x not in accepted]
             if bad:
                 fail(f"{key}.values", f"has '{bad[0]}'; accepted: {', '.join(accepted)}")
@@ -296,7 +297,7 @@ def build_rows(d: dict) -> pd.DataFrame:
     frame = {"row": np.arange(n_rows)}
     for name, v in cols.items():
         col = np.repeat(v, samples)
-        frame[name] = col if name in ("preset", "case") else col.astype(float)
+        frame[name] = col if name in CATEGORICAL else col.astype(float)
     random_axes = [k for k, v in d["axes"].items() if v["kind"] != "grid"]
     if random_axes:
         draws = np.asarray(_draw(d["seed"], n_rows, tuple(
@@ -324,8 +325,15 @@ def _draw(seed: int, n_rows: int, specs: tuple) -> jnp.ndarray:
     return jax.vmap(one)(jnp.arange(n_rows))
 
 
-def _base_scenario(d: dict, preset_name, case: str):
-    """The validated base scenario of one (preset, case) and the disturbance joints mask."""
+def _base_keys(d: dict) -> list[tuple[str, str]]:
+    """The (case, profile) pairs the rows of ``d`` start from."""
+    cases = d["axes"]["case"]["values"] if "case" in d["axes"] else [d["case"]]
+    profiles = d["axes"]["profile"]["values"] if "profile" in d["axes"] else [d["base"].get("profile", "paper")]
+    return [(c, p) for c in dict.fromkeys(cases) for p in dict.fromkeys(profiles)]
+
+
+def _base_scenario(d: dict, preset_name, case: str, profile: str):
+    """The validated base scenario of one (preset, case, profile) and the disturbance joints mask."""
     base = d["base"]
     dist_joints = base.get("dist_joints", "all")
     if preset_name is not None and preset_name in PAPER:
@@ -341,33 +349,33 @@ def _base_scenario(d: dict, preset_name, case: str):
     n = int(arm.m.shape[0])
     if "target" in base:
         kw["q_d"] = solve_ik(arm, base["target"], seed=int(base.get("ik_seed", 0))).q
-    for key in ("q0", "qd0", "q_d", "P", "D") + CTRL_SCALARS + ("dist_t0", "steer_start"):
+    for key in ("q0", "qd0", "q_d", "dist_t0", "steer_start") + tuple(p.name for p in CONTROL):
         if key in base:
             kw[key] = base[key]
     mask = disturbance_vector(n, 1.0, dist_joints)
     if "dist" in base:
         kw["dist"] = float(base["dist"]) * mask
-    ctrl_keys = set(CTRL_SCALARS) | {"P", "D"}
-    ctrl = {k: kw.pop(k) for k in list(kw) if k in ctrl_keys}
-    scn = make_scenario(arm, kw.pop("q0"), kw.pop("q_d"), **kw, dt=d["run"]["dt"], **ctrl)
+    scn = make_scenario(arm, kw.pop("q0"), kw.pop("q_d"), **kw, dt=d["run"]["dt"], profile=profile)
     return scn, mask
 
 
 def _rows_scenario(d: dict, rows: pd.DataFrame):
     """Stacked :class:`Scenario` of ``rows`` (all of one preset, so one link count)."""
     preset_name = rows["preset"].iloc[0] if "preset" in rows else d.get("preset")
-    cases = rows["case"] if "case" in rows else pd.Series([d["case"]] * len(rows))
     B = len(rows)
+    cases = rows["case"] if "case" in rows else [d["case"]] * B
+    profiles = rows["profile"] if "profile" in rows else [d["base"].get("profile", "paper")] * B
+    keys = list(zip(cases, profiles))
     model_error = any(k.startswith("model_error") for k in d["axes"])
-    leaves = {c: _base_scenario(d, preset_name, c) for c in cases.unique()}
-    mask = leaves[cases.iloc[0]][1]
-    pick = np.array([list(leaves).index(c) for c in cases])
-    per_case = [jax.tree.map(np.asarray, leaves[c][0]) for c in leaves]
+    leaves = {k: _base_scenario(d, preset_name, *k) for k in dict.fromkeys(keys)}
+    mask = leaves[keys[0]][1]
+    pick = np.array([list(leaves).index(k) for k in keys])
+    per_case = [jax.tree.map(np.asarray, leaves[k][0]) for k in leaves]
     batch = jax.tree.map(lambda *xs: np.stack(xs)[pick].copy(), *per_case)
     q0, qd0 = batch.q0, batch.qd0
     ctrl = batch.ctrl._asdict()
     for name in rows.columns:
-        if name in ("row", "seed", "preset", "case"):
+        if name in ("row", "seed") or name in CATEGORICAL:
             continue
         v = rows[name].to_numpy(dtype=float)
         if name.startswith("q0_"):
@@ -378,9 +386,9 @@ def _rows_scenario(d: dict, rows: pd.DataFrame):
             ctrl[name][:] = v[:, None]
         elif name[:2] in ("P_", "D_"):
             ctrl[name[0]][:, int(name[2:]) - 1] = v
-        elif name in ("link_m_feedback", "period_correction"):
-            ctrl[name] = (v != 0).astype(float)  # switches, as in make_scenario
-        elif name in CTRL_SCALARS:
+        elif name in SWITCHES:
+            ctrl[name] = (v != 0).astype(float)  # as in params.check_value
+        elif name in SCALARS:
             ctrl[name] = v
         elif name == "dist":
             batch = batch._replace(dist=v[:, None] * mask[None, :])
@@ -407,21 +415,27 @@ def _rows_scenario(d: dict, rows: pd.DataFrame):
 
 
 def _check_rows(d: dict, rows: pd.DataFrame, fail):
-    """Vectorised range checks of every axis value, before any compute."""
+    """Vectorised range checks of every axis value (from the declarations), before any compute."""
     if len(rows) == 0:
         fail("axes", "produce no rows")
-    positive = {"P", "D", "e1", "e2", "tol_q", "tol_v", "A_max"}
+    profiles = rows["profile"] if "profile" in rows else pd.Series([d["base"].get("profile", "paper")] * len(rows))
     for name in rows.columns:
-        if name in ("row", "seed", "preset", "case"):
+        if name in ("row", "seed") or name in CATEGORICAL:
             continue
         v = rows[name].to_numpy(dtype=float)
         key = f"axes.{name}"
-        if np.any(np.isnan(v)) or (not np.all(np.isfinite(v)) and name != "A_max"):
-            fail(key, "must be finite (A_max may be inf)")
-        if (name in positive or name[:2] in ("P_", "D_")) and np.any(v <= 0):
-            fail(key, f"must be > 0, got min {v.min():g}")
-        if name in ("eta1", "eta2", "sb_margin") and np.any((v < 0) | (v >= 1)):
-            fail(key, f"must be in [0, 1), got values in [{v.min():g}, {v.max():g}]")
+        param = name[0] if name[:2] in ("P_", "D_") else name
+        if param in PARAM_KEYS:
+            try:
+                check_values(param, v)
+            except UserError as e:
+                fail(key, str(e).split(" ", 1)[1])  # the message without its leading name
+            if param in SWITCHES:
+                off = (v == 0) & profiles.map(lambda p: bool(BY_NAME[param].value(p))).to_numpy()
+                if off.any():
+                    fail(key, f"= 0 contradicts profile '{profiles[off].iloc[0]}', which turns it on")
+        elif not np.all(np.isfinite(v)):
+            fail(key, "must be finite")
         if name.startswith("model_error") and np.any(v <= -1):
             fail(key, f"must be > -1 (a relative error), got min {v.min():g}")
         if name == "dist_t0" and np.any(v < 0):

@@ -10,38 +10,22 @@ import numpy as np
 
 from ..errors import UserError
 from ..io import new_out_dir
-from ..sweep import PARAM_KEYS, read_params
-
-
-def _floats(s: str):
-    return [float(x) for x in s.replace(",", " ").split()]
+from ..sweep import read_params
+from .options import add_control_options, control_from_args, floats
 
 
 def add_case_options(p: argparse.ArgumentParser):
     """Options shared by commands that build a paper case with overrides."""
     p.add_argument("--preset", default="AAP1", help="AAP1, AAP2, AAAP1 or AAAP2 (default AAP1)")
     p.add_argument("--case", default="A", help="A (zero velocity), B (PL velocity), C (disturbance)")
-    p.add_argument("--q0", type=_floats, help="initial angles, e.g. '0.7 0.6 0.8' [rad]")
-    p.add_argument("--qd0", type=_floats, help="initial velocities [rad/s]")
+    p.add_argument("--q0", type=floats, help="initial angles, e.g. '0.7 0.6 0.8' [rad]")
+    p.add_argument("--qd0", type=floats, help="initial velocities [rad/s]")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--qd", type=_floats, help="target angles [rad]")
-    g.add_argument("--target", type=_floats, help="target endpoint 'x y' [m], solved by DE IK")
+    g.add_argument("--qd", type=floats, help="target angles [rad]")
+    g.add_argument("--target", type=floats, help="target endpoint 'x y' [m], solved by DE IK")
     p.add_argument("--ik-seed", type=int, default=0, help="seed of the DE IK (with --target)")
-    p.add_argument("--P", type=_floats, help="stage-1 P gain(s): one value or one per active link")
-    p.add_argument("--D", type=_floats, help="stage-1 D gain(s)")
-    p.add_argument("--eta", type=_floats, help="'eta1 eta2' in [0, 1) (default 0.5 0.5)")
-    p.add_argument("--e1", type=float, default=1e-4, help="S_a angle threshold [rad] (paper 1e-4)")
-    p.add_argument("--e2", type=float, default=1e-4, help="S_a velocity threshold [rad/s] (paper 1e-4)")
-    p.add_argument("--tol-q", type=float, default=1e-3, help="convergence tolerance on angles [rad]")
-    p.add_argument("--tol-v", type=float, default=1e-3, help="convergence tolerance on velocities [rad/s]")
-    p.add_argument("--sb-margin", type=float, default=0.0,
-                   help="fraction of the edge-to-target distance into S_b before switching (paper: 0)")
-    p.add_argument("--a-max", type=float, default=float("inf"), help="cap on the steering amplitude A")
-    p.add_argument("--link-m-feedback", action="store_true",
-                   help="PD feedback of link m around its planned path in stage 2 (paper: open loop)")
-    p.add_argument("--period-correction", action="store_true",
-                   help="eq. 41 with the mean of start and predicted end PL velocity")
-    p.add_argument("--q0-signs", type=_floats, help="signs of the printed initial angles, e.g. '1 -1 1'")
+    add_control_options(p)
+    p.add_argument("--q0-signs", type=floats, help="signs of the printed initial angles, e.g. '1 -1 1'")
     p.add_argument("--vel-sign", type=float, default=1.0, help="sign of case B's PL velocity (+1/-1)")
     p.add_argument("--dist", type=float, help="disturbance torque level [N m] (case C: 0.002)")
     p.add_argument("--dist-joints", default="all",
@@ -50,19 +34,23 @@ def add_case_options(p: argparse.ArgumentParser):
     p.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
     p.add_argument("--float32", action="store_true", help="single precision (default float64)")
     p.add_argument("--params", help="TOML file with a [base] table of controller parameters "
-                   "(e.g. the output of 'pmlum tune'); options given with a non-default value win")
+                   "(e.g. the output of 'pmlum tune'); flags given on the command line win")
 
 
 def case_from_args(a) -> tuple:
-    """(scenario, meta) of a paper case with the command-line overrides applied."""
+    """(scenario, meta) of a paper case with the command-line overrides applied.
+
+    Precedence of a controller parameter: its flag, then ``--params``, then the profile.
+    """
     import jax.numpy as jnp
 
     from ..cases import disturbance_vector, paper_case
     from ..ik import solve_ik
+    from ..model import endpoint
     from ..simulation import make_scenario
 
-    if a.params:
-        _apply_params_file(a)
+    ctrl = dict(read_params(a.params), **control_from_args(a)) if a.params else control_from_args(a)
+    profile = ctrl.pop("profile", None) if a.profile is None else a.profile
     c = paper_case(a.preset, a.case, q0_signs=a.q0_signs, vel_sign=a.vel_sign,
                    dist_joints=_dist_joints(a.dist_joints))
     meta = c.pop("meta")
@@ -72,37 +60,18 @@ def case_from_args(a) -> tuple:
         c["q_d"], meta["q_d_source"] = res.q, f"IK (seed {a.ik_seed})"
     elif a.qd is not None:
         c["q_d"], meta["q_d_source"] = np.asarray(a.qd), "--qd"
-    for key in ("q0", "qd0", "P", "D"):
+    for key in ("q0", "qd0"):
         if getattr(a, key) is not None:
             c[key] = np.asarray(getattr(a, key))
     if a.dist is not None:
         c["dist"] = disturbance_vector(n, a.dist, _dist_joints(a.dist_joints))
-    eta = a.eta if a.eta is not None else [0.5, 0.5]
-    if len(eta) != 2:
-        raise UserError(f"'--eta' takes two values 'eta1 eta2', got {len(eta)}")
     arm = c.pop("arm")
-    scn = make_scenario(arm, c.pop("q0"), c.pop("q_d"), **c, eta1=eta[0], eta2=eta[1],
-                        e1=a.e1, e2=a.e2, tol_q=a.tol_q, tol_v=a.tol_v, sb_margin=a.sb_margin,
-                        A_max=a.a_max, link_m_feedback=a.link_m_feedback,
-                        period_correction=a.period_correction, dt=a.dt,
+    ctrl = {"P": c.pop("P"), "D": c.pop("D"), **ctrl}
+    meta["profile"] = profile or "paper"
+    scn = make_scenario(arm, c.pop("q0"), c.pop("q_d"), **c, profile=meta["profile"], **ctrl, dt=a.dt,
                         dtype=jnp.float32 if a.float32 else None)
-    from ..model import endpoint
     meta["target"] = [float(x) for x in np.asarray(endpoint(arm, scn.q_d))]
     return scn, meta
-
-
-def _apply_params_file(a):
-    """Fill options left at their defaults from ``--params`` (an option given with a non-default value wins)."""
-    p = argparse.ArgumentParser()
-    add_case_options(p)
-    defaults = vars(p.parse_args([]))
-    base = read_params(a.params)
-    for key, value in base.items():
-        dest = PARAM_KEYS[key]
-        if dest is not None and getattr(a, dest) == defaults[dest]:
-            setattr(a, dest, [float(v) for v in np.atleast_1d(value)] if key in ("P", "D") else value)
-    if a.eta is None and ("eta1" in base or "eta2" in base):
-        a.eta = [float(base.get("eta1", 0.5)), float(base.get("eta2", 0.5))]
 
 
 def _dist_joints(s):
@@ -194,10 +163,8 @@ def _resolved_settings(a, scn, meta, n_steps) -> dict:
 def cmd_paper(a):
     from ..paper import paper_table, table_markdown
 
-    if len(a.eta) != 2:
-        raise UserError(f"'--eta' takes two values 'eta1 eta2', got {len(a.eta)}")
-    df = paper_table(t_final=a.t_final, dt=a.dt, eta=tuple(a.eta), sb_margin=a.sb_margin,
-                     link_m_feedback=a.link_m_feedback, dist_joints=_dist_joints(a.dist_joints))
+    df = paper_table(t_final=a.t_final, dt=a.dt, dist_joints=_dist_joints(a.dist_joints),
+                     profile=a.profile or "paper", **control_from_args(a))
     out = Path(a.out) if a.out else new_out_dir("paper")
     out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / "paper_table.csv", index=False)
@@ -216,11 +183,10 @@ def register(sub):
     s.add_argument("--overwrite", action="store_true", help="replace the results in an existing --out folder")
     s.set_defaults(func=cmd_simulate)
     s = sub.add_parser("paper", help="run the paper's 12 cases and write the comparison table")
-    s.add_argument("--t-final", type=float, default=150.0)
-    s.add_argument("--dt", type=float, default=1e-3)
-    s.add_argument("--eta", type=_floats, default=[0.5, 0.5])
-    s.add_argument("--sb-margin", type=float, default=0.0)
-    s.add_argument("--link-m-feedback", action="store_true")
-    s.add_argument("--dist-joints", default="all")
-    s.add_argument("--out")
+    s.add_argument("--t-final", type=float, default=150.0, help="horizon [s] (default 150)")
+    s.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
+    add_control_options(s, skip=("P", "D"))
+    s.add_argument("--dist-joints", default="all",
+                   help="joints carrying case C's torque: all, active, passive, or '1,3' (1-based)")
+    s.add_argument("--out", help="output folder (default: a new folder under results/)")
     s.set_defaults(func=cmd_paper)
