@@ -1,0 +1,52 @@
+"""The process-wide settings ``import pmlum_jax`` applies, in one visible place, with opt-outs.
+
+- ``XLA_FLAGS += --xla_cpu_max_isa=AVX`` (x86 only): vector and scalar CPU code then round
+  alike (XLA's AVX2 code contracts ``a*b+c`` into FMAs differently in vector loops and their
+  scalar remainders), so a row gives the same bits whatever the batch size, device count or
+  executor; the steering cycles amplify last-bit differences into different trajectories.
+- ``XLA_FLAGS += --xla_force_host_platform_device_count=<cores>``: one XLA CPU device per core,
+  so batches shard across the cores (XLA runs one device's elementwise loops on one thread).
+- ``jax_enable_x64 = True``: float64 by default, for the physics.
+
+The flags take effect only if JAX's CPU backend is not yet initialised when pmlum_jax is
+imported, and never override a flag already in ``XLA_FLAGS``. Opt out before the import with
+``PMLUM_JAX_XLA_FLAGS=0`` (leave XLA_FLAGS alone) and ``PMLUM_JAX_X64=0`` (leave x64 alone).
+:func:`host_settings` says what was applied.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+
+_APPLIED: dict = {}
+
+
+def apply_on_import() -> None:
+    """Apply the settings above (called once, by ``pmlum_jax/__init__.py``)."""
+    added = []
+    if os.environ.get("PMLUM_JAX_XLA_FLAGS", "1") != "0":
+        flags = os.environ.get("XLA_FLAGS", "")
+        if platform.machine().lower() in ("x86_64", "amd64") and "xla_cpu_max_isa" not in flags:
+            added.append("--xla_cpu_max_isa=AVX")
+        if "xla_force_host_platform_device_count" not in flags:
+            added.append(f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+        os.environ["XLA_FLAGS"] = " ".join([flags.strip()] + added).strip()
+    import jax
+
+    x64 = os.environ.get("PMLUM_JAX_X64", "1") != "0"
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+    _APPLIED.update(xla_flags_added=added, x64_enabled_by_pmlum_jax=x64)
+
+
+def host_settings() -> dict:
+    """What ``import pmlum_jax`` changed, and what is in effect now.
+
+    ``xla_flags_added``: the flags it appended to ``XLA_FLAGS`` (in effect only if JAX was not
+    initialised before); ``x64_enabled_by_pmlum_jax``; ``jax_enable_x64`` and ``devices``: the
+    state now (reading ``devices`` initialises JAX's backend).
+    """
+    import jax
+
+    return dict(_APPLIED, jax_enable_x64=bool(jax.config.jax_enable_x64), devices=len(jax.devices()))

@@ -1,0 +1,36 @@
+"""The process-wide settings of ``import pmlum_jax`` are visible and can be opted out of."""
+
+import json
+import subprocess
+import sys
+
+CODE = ("import json, os; import pmlum_jax as pj; s = pj.host_settings(); "
+        "s['XLA_FLAGS'] = os.environ.get('XLA_FLAGS', ''); print(json.dumps(s))")
+
+
+def _settings(env):
+    out = subprocess.run([sys.executable, "-c", CODE], env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_import_applies_and_reports_the_settings():
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("XLA_FLAGS", "PMLUM_JAX_XLA_FLAGS",
+                                                                           "PMLUM_JAX_X64")}
+    s = _settings(env)
+    assert s["jax_enable_x64"] and s["x64_enabled_by_pmlum_jax"]
+    assert "--xla_force_host_platform_device_count" in s["XLA_FLAGS"]
+    assert all(f in s["XLA_FLAGS"] for f in s["xla_flags_added"]) and s["xla_flags_added"]
+
+
+def test_opt_outs_leave_the_process_alone():
+    env = {k: v for k, v in __import__("os").environ.items() if k != "XLA_FLAGS"}
+    s = _settings(dict(env, PMLUM_JAX_XLA_FLAGS="0", PMLUM_JAX_X64="0"))
+    assert s["xla_flags_added"] == [] and s["XLA_FLAGS"] == "" and not s["jax_enable_x64"]
+    assert s["devices"] == 1
+
+
+def test_a_users_own_flag_is_kept():
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PMLUM_JAX_XLA_FLAGS"}
+    s = _settings(dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=3"))
+    assert s["devices"] == 3 and "--xla_force_host_platform_device_count=3" in s["XLA_FLAGS"]
+    assert not any("device_count" in f for f in s["xla_flags_added"])
