@@ -248,14 +248,26 @@ def rollout(scn: Scenario, n_steps: int, record: bool = False, token=None):
     return metrics(scn, _final(scn, c, n_steps)), traj
 
 
-def rollout_batch(scn: Scenario, n_steps: int, record: bool = False):
-    """``vmap`` of :func:`rollout` over a batch (leading axis on every leaf).
+def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=None):
+    """``vmap`` of :func:`rollout` over a batch (leading axis on every leaf), on every device.
 
-    Without ``record`` only the metrics are returned and nothing is stored per step. The
-    vector field's intermediates pass fusion barriers (:func:`materialize`), whose token
-    is given here as a run-time argument so that the compiler cannot fold it.
+    The batch is padded to a multiple of the device count (repeating its last row), sharded
+    across ``devices`` (default ``jax.devices()``: every core with pmlum_jax's host settings,
+    or every GPU) and the results are returned unpadded; a row's result does not depend on the
+    batch it runs in. Without ``record`` only the metrics are returned and nothing is stored
+    per step. The vector field's intermediates pass fusion barriers (:func:`materialize`),
+    whose token is given here as a run-time argument so that the compiler cannot fold it.
     """
-    return _rollout_batch(scn, n_steps, record, jnp.ones((), jnp.int32))
+    devices = jax.devices() if devices is None else list(devices)
+    B = jax.tree.leaves(scn)[0].shape[0]
+    pad = (-B) % len(devices)
+    if pad:
+        scn = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), scn)
+    if len(devices) > 1:
+        mesh = jax.sharding.Mesh(np.array(devices), ("rows",))
+        scn = jax.device_put(scn, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rows")))
+    out = _rollout_batch(scn, n_steps, record, jnp.ones((), jnp.int32))
+    return jax.tree.map(lambda x: x[:B], out) if pad else out
 
 
 @partial(jax.jit, static_argnames=("n_steps", "record"))

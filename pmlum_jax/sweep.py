@@ -472,20 +472,12 @@ def run_chunk(d: dict, rows: pd.DataFrame) -> pd.DataFrame:
     """Metrics of one chunk of rows: one call of the compiled, vmapped rollout.
 
     The batch is padded to ``run.chunk_size`` (repeating its last row) so every chunk has
-    one shape, and sharded across ``jax.devices()`` when there are several.
+    one shape; :func:`~pmlum_jax.simulation.rollout_batch` shards it across the devices.
     """
     batch, B = _rows_scenario(d, rows)
-    size = max(d["run"]["chunk_size"], 2)
-    devices = jax.devices()
-    size += (-size) % len(devices)
-    pad = np.concatenate([np.arange(B), np.full(size - B, B - 1)])
-    batch = jax.tree.map(lambda x: x[pad], batch)
-    if len(devices) > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        batch = jax.device_put(batch, NamedSharding(Mesh(np.array(devices), ("rows",)), PartitionSpec("rows")))
+    pad = np.concatenate([np.arange(B), np.full(max(d["run"]["chunk_size"], 2) - B, B - 1)])
     n_steps = n_steps_for(d["run"]["t_final"], d["run"]["dt"])
-    met = jax.tree.map(lambda x: np.asarray(x)[:B], rollout_batch(batch, n_steps))
+    met = jax.tree.map(lambda x: np.asarray(x)[:B], rollout_batch(jax.tree.map(lambda x: x[pad], batch), n_steps))
     out = rows.reset_index(drop=True).copy()
     for k in METRICS:
         out[k] = met[k]

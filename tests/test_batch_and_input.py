@@ -74,3 +74,35 @@ def test_diverging_row_is_flagged_not_fatal():
     assert pj.simulation.STATUSES[met["status"][1]] == "diverged"
     assert pj.simulation.STATUSES[met["status"][0]] != "diverged"
     assert np.all(np.isfinite(met["final_q_error"][1]))  # frozen at its last finite state
+
+
+def test_rollout_batch_pads_to_the_devices_and_unpads():
+    """An odd batch over the host devices gives each row's single-run result, unpadded."""
+    import jax
+    from pmlum_jax.simulation import rollout, rollout_batch, stack
+
+    arm = pj.preset("AAP1")
+    rng = np.random.default_rng(5)
+    scns = [pj.make_scenario(arm, rng.uniform(0.3, 1.0, 3), [1.4290, -1.0792, -1.8458], dt=0.01,
+                             profile="robust") for _ in range(5)]
+    met = rollout_batch(stack(scns), 300)
+    assert met["t1"].shape == (5,) and len(jax.devices()) >= 1
+    for i, s in enumerate(scns):
+        one, _ = rollout(s, 300)
+        for k in ("t1", "final_q_error", "max_abs_tau", "status"):
+            np.testing.assert_array_equal(np.asarray(met[k][i]), np.asarray(one[k]))
+
+
+def test_a_sweep_compiles_once_per_shape():
+    """Three chunks of one sweep: one trace of the batched rollout (the design rests on it)."""
+    from pmlum_jax.simulation import _rollout_batch
+    from pmlum_jax.sweep import run_sweep
+
+    definition = {"name": "traces", "preset": "AAP1", "run": {"dt": 0.02, "t_final": 2.0, "chunk_size": 4},
+                  "axes": {"q0_1": {"uniform": [0.4, 1.0]}, "eta1": {"values": [0.3, 0.5, 0.7]}}}
+    definition["run"]["samples"] = 4  # 12 rows -> 3 chunks
+    before = _rollout_batch._cache_size()
+    df = run_sweep(definition, progress=False)
+    assert len(df) == 12 and _rollout_batch._cache_size() == before + 1
+    run_sweep(dict(definition, seed=1), progress=False)  # other data, same shapes: no new trace
+    assert _rollout_batch._cache_size() == before + 1
