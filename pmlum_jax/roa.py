@@ -40,6 +40,9 @@ from .sweep import run_sweep  # noqa: E402
 NOT_ADMISSIBLE = "not_admissible"
 OUTCOMES = ("converged", "failed", "still_steering", NOT_ADMISSIBLE)
 MIN_STEPS_PER_CYCLE = 20  # a first cycle shorter than this many steps is flagged unresolved
+# cycle budget of "converged": steering runs on to the stop rule (stop_q = stop_v = 1e-6,
+# docs/method.md §7.1), about 22 cycles at eta = 0.5 and 40 at 0.7 on AAP1's S_b strip
+N_CYCLES_MAX = 60
 
 
 # ----------------------------------------------------------------------------- grids
@@ -109,15 +112,19 @@ def _run_cells(name, preset, q_d, cells: pd.DataFrame, axes: dict, base: dict, d
 def _outcome_columns(df: pd.DataFrame, n_links: int, n_cycles_max: int, dt: float) -> pd.DataFrame:
     """Derived per-cell columns shared by the ROA maps (NaN where not simulated).
 
-    The criterion: ``converged`` = the whole state entered the tolerance box
-    (``t_converged`` finite) and the run started at most ``n_cycles_max`` steering cycles.
-    ``outcome``: converged, failed (admissible but not converged, no longer steering),
-    still_steering (status timeout: undecided at the horizon) or not_admissible.
+    The criterion: ``converged`` = status converged (the whole state inside the tolerance
+    box from ``t_converged``, the start of its final stay, to the horizon) and the run started
+    at most ``n_cycles_max`` steering cycles. ``held`` is status converged alone (kept as a
+    column; it differs from ``converged`` only by the cycle budget), ``reached`` = the box was
+    entered at some step (``t_first_entry`` finite; it may have been left again).
+    ``outcome``: converged, failed (admissible but not converged, no longer steering, or held
+    with more cycles than the budget), still_steering (status timeout: undecided at the
+    horizon) or not_admissible.
     """
     df["final_pl_error"] = df[f"final_q_error_{n_links}"]
-    df["reached"] = np.isfinite(df["t_converged"].to_numpy(float))
-    df["converged"] = df["reached"] & (df["n_cycles"].fillna(np.inf) <= n_cycles_max)
-    df["held"] = df["status"].eq("converged")  # still inside the box at t_final
+    df["reached"] = np.isfinite(df["t_first_entry"].to_numpy(float))
+    df["held"] = df["status"].eq("converged")  # in the box from t_converged to t_final
+    df["converged"] = df["held"] & (df["n_cycles"].fillna(np.inf) <= n_cycles_max)
     df["steps_per_cycle"] = df["T_first"] / dt
     df["resolved"] = df["steps_per_cycle"] >= MIN_STEPS_PER_CYCLE
     df["outcome"] = np.select([~df["admissible"], df["converged"], df["status"].eq("timeout")],
@@ -125,7 +132,7 @@ def _outcome_columns(df: pd.DataFrame, n_links: int, n_cycles_max: int, dt: floa
     return df
 
 
-def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycles_max=30,
+def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycles_max=N_CYCLES_MAX,
             dt=0.005, t_final=400.0, out=None, *, q_d=None, q2d=None, cells="admissible",
             progress=True, chunk_size=1024, **options) -> pd.DataFrame:
     """Outcome of stage 2 from the ideal PVP start over a (q2^0, v0) grid, per (eta1, eta2).
@@ -141,11 +148,11 @@ def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycle
     **Returns** one row per (eta pair, q20, v0): ``admissible`` (analytic S_b, eq. 45, margin
     0: the test the rollout applies at t = 0), ``simulated``, the sweep metrics (``status``
     ``not_admissible`` where not simulated), ``final_pl_error`` (final_q_error of the PL),
-    ``reached`` (all joints within ``tol_q``, ``tol_v`` at some step), ``converged``
-    (**the criterion**: reached, with at most ``n_cycles_max`` cycles started in all),
-    ``outcome`` (converged / failed / still_steering at the horizon / not_admissible),
-    ``held`` (status converged: still in tolerance at ``t_final``; without friction the PL
-    drifts out of the box at its residual speed < tol_v), ``steps_per_cycle`` and
+    ``converged`` (**the criterion**: status converged, i.e. all joints within ``tol_q``,
+    ``tol_v`` from ``t_converged`` to ``t_final``, with at most ``n_cycles_max`` cycles started
+    in all), ``held`` (status converged, without the cycle budget), ``reached`` (the box
+    entered at some step, ``t_first_entry`` finite), ``outcome`` (converged / failed /
+    still_steering at the horizon / not_admissible), ``steps_per_cycle`` and
     ``resolved`` (first period >= 20 steps), ``n_cycles_pred`` (cycles the nilpotent model
     needs: error and velocity shrink by eta1, eta2 per cycle), ``rel_pos`` (0 at the
     quadrant edge +-pi/2 the PL enters from, 1 at q2d).
@@ -181,7 +188,8 @@ def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycle
                 df[c] = np.nan if c != "status" else NOT_ADMISSIBLE
             df.loc[sel, c] = sim[c].to_numpy()
     else:
-        for c in ("t1", "t_switch", "n_cycles", "t_converged", f"final_q_error_{n}", "A_first", "T_first"):
+        for c in ("t1", "t_switch", "n_cycles", "t_first_entry", "t_converged", f"final_q_error_{n}", "A_first",
+                  "T_first"):
             df[c] = np.nan
     df = _outcome_columns(df, n, n_cycles_max, dt)
     df["preset"], df["dt"], df["t_final"], df["n_cycles_max"] = str(preset).upper(), dt, t_final, n_cycles_max
@@ -189,7 +197,7 @@ def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycle
 
 
 def initial_angle_map(preset="AAP1", angles=(2, 3), grid_a=None, grid_b=None, etas=((0.5, 0.5),),
-                      n_cycles_max=30, dt=0.005, t_final=150.0, out=None, *, case="A",
+                      n_cycles_max=N_CYCLES_MAX, dt=0.005, t_final=150.0, out=None, *, case="A",
                       progress=True, chunk_size=1024, **options) -> pd.DataFrame:
     """Outcome of the full two-stage run over two initial joint angles ``q0_i``, ``q0_j``.
 
@@ -293,8 +301,10 @@ def _eta_label(e1, e2) -> str:
 
 def summarize_roa(df: pd.DataFrame) -> pd.DataFrame:
     """Per (eta1, eta2): cells, admissible fraction, the outcome fractions of the admissible
-    cells (converged, failed, still steering at the horizon), held (still in tolerance at
-    t_final), median cycles of the converged cells and the unresolved cells (T < 20 dt).
+    cells (converged, failed, still steering at the horizon), reached (entered the box at some
+    step, perhaps only passing through), held_over_budget (held to the horizon with more
+    cycles than the budget: counted as failed), median cycles of the converged cells and the
+    unresolved cells (T < 20 dt).
 
     A group without admissible cells (a grid too coarse to hit S_b) has ``admissible = 0``
     and NaN (undefined, not zero) fractions and median; ``pmlum roa`` warns about it."""
@@ -308,7 +318,8 @@ def summarize_roa(df: pd.DataFrame) -> pd.DataFrame:
                      "converged_frac": frac(adm["outcome"].eq("converged")),
                      "failed_frac": frac(adm["outcome"].eq("failed")),
                      "still_steering_frac": frac(adm["outcome"].eq("still_steering")),
-                     "held_frac": frac(adm["held"]),
+                     "reached_frac": frac(adm["reached"]),
+                     "held_over_budget": int((adm["held"] & ~adm["converged"]).sum()),
                      "median_cycles": adm.loc[adm["converged"], "n_cycles"].median(),
                      "unresolved": int((~adm["resolved"]).sum())})
     return pd.DataFrame(rows)
@@ -355,21 +366,18 @@ def summarize_one_cycle(df: pd.DataFrame, resolved_only=True) -> pd.DataFrame:
 GREY, FAILED, STEERING = "#cfcfcf", "#e31a1c", "#f28e2b"
 STATUS_COLORS = {"converged": "#2ca02c", "timeout": STEERING, "steering_failed": FAILED,
                  "diverged": "#6a3d9a", "not_switched": GREY}
-# the categories of value="status": the outcome of the criterion (as in the titles), with the
-# converged cells split by whether they are still in tolerance at the horizon
-OUTCOME_COLORS = {"converged, held to the horizon": "#1b7837",
-                  "converged, drifted out by the horizon": "#a6dba0",
-                  "failed": FAILED, "still steering at the horizon": STEERING, "diverged": "#6a3d9a"}
+# the categories of value="status": the outcome of the criterion (as in the titles); converged
+# = in the tolerance box from t_converged to the horizon within the cycle budget
+OUTCOME_COLORS = {"converged": "#1b7837", "failed": FAILED, "still steering at the horizon": STEERING,
+                  "diverged": "#6a3d9a"}
 
 
 def outcome_category(g: pd.DataFrame) -> pd.Series:
     """The ``value="status"`` category of each cell (a key of :data:`OUTCOME_COLORS`, or NaN
     for a cell that is not admissible / never switched)."""
-    held = g["held"].fillna(False).astype(bool) if "held" in g else g["status"].eq("converged")
-    cat = np.select([~g["admissible"].astype(bool), g["converged"].astype(bool) & held, g["converged"].astype(bool),
+    cat = np.select([~g["admissible"].astype(bool), g["converged"].astype(bool),
                      g["status"].eq("diverged"), g["outcome"].eq("still_steering")],
-                    ["", "converged, held to the horizon", "converged, drifted out by the horizon",
-                     "diverged", "still steering at the horizon"], "failed")
+                    ["", "converged", "diverged", "still steering at the horizon"], "failed")
     return pd.Series(np.where(cat == "", None, cat), index=g.index, dtype=object)
 
 
@@ -424,8 +432,7 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
     ``value``: ``"cycles"`` (n_cycles of the converged cells; failed cells red, cells
     still steering at the horizon orange), ``"log10_error"`` (log10 final PL error of the
     admissible cells) or ``"status"`` (the outcome of the criterion, :func:`outcome_category`:
-    converged cells dark green if still in tolerance at the horizon, light green if they
-    drifted out after converging; failed red, still steering orange, diverged purple). Non-admissible cells are grey, the
+    converged green, failed red, still steering orange, diverged purple). Non-admissible cells are grey, the
     S_b region (eq. 45) is outlined in black, q2d dashed blue, the quadrant edges 0, +-pi/2,
     +-pi dotted, cells whose first cycle has fewer than 20 steps dotted. ``zoom`` limits the
     axes to the admissible cells. A frame of :func:`initial_angle_map` is drawn over its two
@@ -507,7 +514,8 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
         p = df["preset"].iloc[0] if "preset" in df else ""
         title = (f"{p}: stage 2 from the ideal PVP start" if pl else f"{p}: full two-stage run") + \
             f"\n(dt {df['dt'].iloc[0]:g} s, horizon {df['t_final'].iloc[0]:g} s, " \
-            f"converged = in tolerance within {int(df['n_cycles_max'].iloc[0])} cycles)"
+            f"converged = in tolerance from t_converged to the horizon, within " \
+            f"{int(df['n_cycles_max'].iloc[0])} cycles)"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / fig.get_figheight()))
     return fig

@@ -295,13 +295,13 @@ def test_roa_status_map_colours_converged_cells_as_converged():
     df.loc[status == "not_switched", "outcome"] = "not_admissible"
     assert len(df) == n
     cat = roa.outcome_category(df)
-    # a cell that converged and later drifted out (sweep status steering_failed) is converged here
-    assert cat.iloc[0] == "converged, drifted out by the horizon" and cat.iloc[1] == "converged, held to the horizon"
+    # converged = the criterion's column (status converged within the cycle budget), nothing else
+    assert cat.iloc[0] == "converged" and cat.iloc[1] == "converged"
     assert cat.iloc[2] == "still steering at the horizon" and cat.iloc[3] == "diverged"
     assert cat.iloc[4] is None and cat.iloc[5] == "failed"
     fig = roa.plot_roa(df, value="status")
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
-    assert "converged, held to the horizon (2)" in labels and "failed (2)" in labels
+    assert "converged (4)" in labels and "failed (2)" in labels
     colours = set(roa.OUTCOME_COLORS.values())
     assert len(colours) == len(roa.OUTCOME_COLORS)  # one colour per category
     assert roa.FAILED.lower() not in ("#440154", "#7a0010", "#000000")  # not viridis' dark end
