@@ -46,7 +46,7 @@ def add_control_options(p: argparse.ArgumentParser, skip=()):
 def control_from_args(a, skip=()) -> dict:
     """The controller parameters given on the command line (``None`` = not given)."""
     given = {prm.name: getattr(a, prm.name) for prm in CONTROL if prm.name not in skip}
-    eta = getattr(a, "eta", None)
+    eta = getattr(a, "eta", None) if "eta1" not in skip else None
     if eta is not None:
         if len(eta) != 2:
             raise UserError(f"'--eta' takes two values 'eta1 eta2', got {len(eta)}")

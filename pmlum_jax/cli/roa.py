@@ -11,8 +11,12 @@ import pandas as pd
 
 from ..cases import PAPER
 from ..io import new_out_dir
+from .options import add_control_options, control_from_args
 from ..roa import (MIN_STEPS_PER_CYCLE, failure_table, initial_angle_map, one_cycle_map, pl_angle_grid,
                    plot_one_cycle, plot_roa, roa_map, summarize_one_cycle, summarize_roa, velocity_grid)
+
+
+_SKIP = ("P", "D", "eta1", "eta2")  # the maps keep the preset's gains; its --eta takes pairs
 
 
 def register(sub):
@@ -37,10 +41,7 @@ def register(sub):
     p.add_argument("--dt", type=float, default=0.005,
                    help="RK4 step [s] (default 0.005; 0.01 misjudges ~5 %% of AAP1's cells)")
     p.add_argument("--t-final", type=float, help="horizon [s] (default 400; 150 with --over-initial-angles)")
-    p.add_argument("--sb-margin", type=float, default=0.0, help="S_b margin for stage-1 switches (paper: 0)")
-    p.add_argument("--a-max", type=float, default=float("inf"), help="cap on the amplitude A")
-    p.add_argument("--link-m-feedback", action="store_true", help="feedback on link m in stage 2")
-    p.add_argument("--period-correction", action="store_true", help="eq. 41 with the mean velocity")
+    add_control_options(p, skip=_SKIP)
     p.add_argument("--out", help="output folder (default: a new folder under results/); the same "
                    "command on the same folder resumes, other results there are refused unless --overwrite")
     p.add_argument("--overwrite", action="store_true",
@@ -111,7 +112,7 @@ def cmd_roa(a):
     if a.nq < 2 or a.nv < 2 or a.vmax <= 0:
         raise ValueError("'--nq' and '--nv' must be >= 2 and '--vmax' > 0")
     etas = [tuple(e) for e in (a.eta or [[0.5, 0.5]])]
-    options = dict(sb_margin=a.sb_margin, A_max=a.a_max, link_m_feedback=a.link_m_feedback)
+    options = control_from_args(a, skip=_SKIP) | ({"profile": a.profile} if a.profile else {})
     out = _prepare_out(a, Path(a.out) if a.out else new_out_dir(f"roa-{a.preset.upper()}"))
     progress = not a.no_progress
     t0 = time.time()
@@ -125,7 +126,7 @@ def cmd_roa(a):
         i, j = a.angles
         df = initial_angle_map(a.preset, a.angles, pl_angle_grid(a.nq), pl_angle_grid(a.nq), etas,
                                a.n_cycles_max, a.dt, t_final, out / "sweep_initial_angles", case=a.case,
-                               progress=progress, period_correction=a.period_correction, **options)
+                               progress=progress, **options)
         tables["initial_angles"] = df
         lines += [f"Full two-stage run (paper case {a.case}) over the initial angles q0_{i}, q0_{j} "
                   f"({a.nq} x {a.nq} in (-pi, pi]); dt {a.dt} s, horizon {t_final} s. 'admissible' here = "
@@ -136,7 +137,7 @@ def cmd_roa(a):
         t_final = a.t_final or 400.0
         df = roa_map(a.preset, pl_angle_grid(a.nq), velocity_grid(a.nv, a.vmax), etas, a.n_cycles_max, a.dt,
                      t_final, out / "sweep_roa", q2d=a.q2d, progress=progress,
-                     period_correction=a.period_correction, **options)
+                     **options)
         tables["roa"] = df
         lines += [f"Stage 2 from the ideal PVP start (active links at target, at rest) over q2^0 "
                   f"({a.nq} in (-pi, pi]) x v0 ({a.nv} in [-{a.vmax:g}, {a.vmax:g}] rad/s), q2d = "
@@ -169,7 +170,8 @@ def cmd_roa(a):
                   "1 = q2d) and |v0| [rad/s]:", "", _md(ft), ""]
     if a.one_cycle:
         oc = one_cycle_map(a.preset, pl_angle_grid(a.nq), velocity_grid(a.nv, a.vmax), etas, (False, True),
-                           a.dt, out / "sweep_one_cycle", q2d=a.q2d, progress=progress, **options)
+                           a.dt, out / "sweep_one_cycle", q2d=a.q2d, progress=progress,
+                           **{k: v for k, v in options.items() if k != "period_correction"})
         tables["one_cycle"] = oc
         figs["one_cycle.png"] = plot_one_cycle(oc)
         lines += ["## One steering cycle vs the nilpotent prediction", "",
