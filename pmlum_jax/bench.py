@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from .model import _coefficients, preset
+from .model import coefficient_terms, preset
 from .cases import PAPER, paper_case
 from .simulation import _rollout_batch, make_scenario, n_steps_for, rollout
 from .sweep import run_sweep
@@ -68,7 +68,7 @@ def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3) -> dict:
 
 def _aap1_coefficients() -> np.ndarray:
     """``c_ij`` of the absolute-angle mass matrix of AAP1 as a NumPy (n, n) array."""
-    return np.array(jax.tree.map(np.asarray, _coefficients(preset("AAP1"))))
+    return np.array(jax.tree.map(np.asarray, coefficient_terms(preset("AAP1"))))
 
 
 def _numpy_field(c, P, D, q_d, q, qd):

@@ -113,7 +113,7 @@ def _suffix_sums(xs):
     return out[::-1]
 
 
-def _coefficients(arm: Arm):
+def coefficient_terms(arm: Arm):
     """``c[i][j]`` (nested lists) with ``Ma_ij = c_ij cos(theta_i - theta_j)``, the
     absolute-angle mass matrix: ``c_ii = m_i l_i^2 + J_i + L_i^2 sum_{k>i} m_k`` and
     ``c_ij = L_i (m_j l_j + L_j sum_{k>j} m_k)`` for ``i < j``.
@@ -149,7 +149,7 @@ def mass_bias_terms(arm: Arm, q, qd, trig=None):
     """
     n = q.shape[0]
     sp, cp = relative_trig(q) if trig is None else trig
-    c = _coefficients(arm)
+    c = coefficient_terms(arm)
     thd2 = [x**2 for x in _prefix_sums([qd[i] for i in range(n)])]
     Ma = [[c[i][i] if i == j else c[i][j] * (cp[i] * cp[j] + sp[i] * sp[j]) for j in range(n)]
           for i in range(n)]
@@ -187,6 +187,30 @@ def mass_matrix(arm: Arm, q):
 def bias_forces(arm: Arm, q, qd):
     """Coriolis and centrifugal forces ``H(q, qd) = Mdot qd - 1/2 d/dq(qd^T M qd)``, shape (n,)."""
     return mass_and_bias(arm, q, qd)[1]
+
+
+def coefficients(arm: Arm) -> jnp.ndarray:
+    """:func:`coefficient_terms` as an array, shape (n, n)."""
+    return jnp.stack([jnp.stack(row) for row in coefficient_terms(arm)])
+
+
+def mass_bias_array(c, q, qd):
+    """``M(q)``, ``H(q, qd)`` (eq. 1) in array form from :func:`coefficients` ``c``.
+
+    The same equations as :func:`mass_bias_terms` (``M = S^T Ma S``, ``H = S^T Ha`` with
+    ``Ha_i = sum_j c_ij sin(theta_i - theta_j) thetadot_j^2``), written with a few array
+    operations: under ``jax.grad`` through a long rollout (tuning) it compiles in seconds,
+    where the unrolled scalar form, fastest in the batched forward pass, takes minutes.
+    ``c`` depends on the arm only and is computed once outside the time loop.
+    """
+    th, thd = jnp.cumsum(q), jnp.cumsum(qd)
+    s, co = jnp.sin(th), jnp.cos(th)
+    cos_d = co[:, None] * co[None, :] + s[:, None] * s[None, :]
+    sin_d = s[:, None] * co[None, :] - co[:, None] * s[None, :]
+    Ma = c * cos_d
+    Ha = (c * sin_d) @ thd**2
+    S = jnp.tril(jnp.ones_like(c))
+    return S.T @ Ma @ S, S.T @ Ha
 
 
 def solve_terms(M, b):

@@ -72,7 +72,7 @@ import numpy as np
 from . import controllers as C
 from .cases import disturbance_vector, paper_case
 from .integrator import rk4_step
-from .model import Arm, _coefficients, pvp_params, solve_spd
+from .model import Arm, coefficients, mass_bias_array, pvp_params, solve_spd
 from .report import wilson_interval
 from .simulation import STATUSES, control_params, make_scenario, n_steps_for, rollout_batch
 
@@ -175,29 +175,6 @@ def _with_params(cp: C.ControlParams, params: dict) -> C.ControlParams:
 
 # --- the two differentiable rollouts -----------------------------------------------------
 
-def coefficients(arm: Arm) -> jnp.ndarray:
-    """``c`` (n, n) with absolute-angle mass matrix ``Ma_ij = c_ij cos(theta_i - theta_j)``."""
-    return jnp.stack([jnp.stack(row) for row in _coefficients(arm)])
-
-
-def mass_bias(c, q, qd):
-    """``M(q)``, ``H(q, qd)`` (eq. 1) in array form from :func:`coefficients` ``c``.
-
-    Same equations as :func:`model.mass_bias_terms` (``M = S^T Ma S``, ``H = S^T Ha`` with
-    ``Ha_i = sum_j c_ij sin(theta_i - theta_j) thetadot_j^2``), written with a few array
-    operations so that the differentiated rollout compiles in seconds; ``c`` depends on the
-    arm only and is computed once outside the time loop.
-    """
-    th, thd = jnp.cumsum(q), jnp.cumsum(qd)
-    s, co = jnp.sin(th), jnp.cos(th)
-    cos_d = co[:, None] * co[None, :] + s[:, None] * s[None, :]
-    sin_d = s[:, None] * co[None, :] - co[:, None] * s[None, :]
-    Ma = c * cos_d
-    Ha = (c * sin_d) @ thd**2
-    S = jnp.tril(jnp.ones_like(c))
-    return S.T @ Ma @ S, S.T @ Ha
-
-
 def _field(t, x, c_ctrl, c_plant, dist, cp, st, q_d, t_mid, w_v, stage1):
     """Closed loop with running costs: ``(qd, qdd, t |e|^2_w, |tau|^2)``.
 
@@ -207,9 +184,9 @@ def _field(t, x, c_ctrl, c_plant, dist, cp, st, q_d, t_mid, w_v, stage1):
     """
     q, qd = x[0], x[1]
     v = C.stage1_accel(cp, q, qd, q_d) if stage1 else C.active_accel(cp, st, t, q, qd, q_d, t_mid)
-    tau_a, _ = C.pfl(*mass_bias(c_ctrl, q, qd), v)  # eq. 16 / eq. 22; tau_p = 0
+    tau_a, _ = C.pfl(*mass_bias_array(c_ctrl, q, qd), v)  # eq. 16 / eq. 22; tau_p = 0
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
-    M, H = mass_bias(c_plant, q, qd)
+    M, H = mass_bias_array(c_plant, q, qd)
     qdd = solve_spd(M, tau + dist - H)
     e = q[:-1] - q_d[:-1]
     return qd, qdd, t * (jnp.sum(e**2) + w_v * jnp.sum(qd[:-1] ** 2)), jnp.sum(tau**2)

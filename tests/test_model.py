@@ -92,3 +92,17 @@ def test_endpoint_reproduces_paper_targets():
     """docs/method.md §5: the paper's q_d of AAP1 and AAAP1 reach their stated targets."""
     np.testing.assert_allclose(pj.endpoint(pj.preset("AAP1"), jnp.array([1.4290, -1.0792, -1.8458])), [0.4, 0.7], atol=1e-4)
     np.testing.assert_allclose(pj.endpoint(pj.preset("aaap1"), jnp.array([2.4211, -0.8940, -1.9017, 0.5462])), [1.0, 1.5], atol=2e-4)
+
+
+def test_array_form_equals_the_unrolled_model():
+    """``mass_bias_array`` (used under grad by tuning) equals the unrolled ``mass_bias_terms``."""
+    from pmlum_jax.model import coefficients, mass_and_bias, mass_bias_array
+
+    rng = np.random.default_rng(1)
+    for n in (2, 3, 4):
+        arm = random_arm(rng, n)
+        q, qd = rng.uniform(-3, 3, n), rng.uniform(-2, 2, n)
+        M, H = mass_bias_array(coefficients(arm), jnp.asarray(q), jnp.asarray(qd))
+        M0, H0 = mass_and_bias(arm, jnp.asarray(q), jnp.asarray(qd))
+        np.testing.assert_allclose(M, M0, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(H, H0, rtol=1e-12, atol=1e-12)

@@ -25,17 +25,6 @@ def problem():
     return c, prob, cond
 
 
-def test_array_dynamics_equal_the_model():
-    rng = np.random.default_rng(1)
-    for n in (2, 3, 4):
-        arm = random_arm(rng, n)
-        q, qd = rng.uniform(-3, 3, n), rng.uniform(-2, 2, n)
-        M, H = T.mass_bias(T.coefficients(arm), jnp.asarray(q), jnp.asarray(qd))
-        M0, H0 = mass_and_bias(arm, jnp.asarray(q), jnp.asarray(qd))
-        np.testing.assert_allclose(M, M0, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(H, H0, rtol=1e-12, atol=1e-12)
-
-
 def test_grad_matches_central_differences(problem):
     """``loss_and_grad`` (jax.value_and_grad of the loss, what ``tune`` uses) vs central FD."""
     c, prob, cond = problem
