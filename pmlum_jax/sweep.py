@@ -431,7 +431,8 @@ def _check_rows(d: dict, rows: pd.DataFrame, fail):
             except UserError as e:
                 fail(key, str(e).split(" ", 1)[1])  # the message without its leading name
             if param in SWITCHES:
-                off = (v == 0) & profiles.map(lambda p: bool(BY_NAME[param].value(p))).to_numpy()
+                on = {p: bool(BY_NAME[param].value(p)) for p in PROFILES}
+                off = (v == 0) & profiles.map(on).to_numpy()
                 if off.any():
                     fail(key, f"= 0 contradicts profile '{profiles[off].iloc[0]}', which turns it on")
         elif not np.all(np.isfinite(v)):

@@ -75,3 +75,45 @@ def test_profiles_and_contradictions_are_checked():
         pj.simulation.control_params(2, "robust", approach=False)
     with pytest.raises(UserError, match=r"'eta1' must be in \[0, 1\), got 1"):
         pj.simulation.control_params(2, eta1=1.0)
+
+
+def _cli_error(capsys, argv):
+    from pmlum_jax.cli import main
+
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse
+        rc = e.code
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err
+
+
+def test_cli_bad_profile_and_contradiction_are_one_line_errors(capsys, tmp_path):
+    rc, err = _cli_error(capsys, ["simulate", "--profile", "fast"])
+    assert rc == 2 and "--profile" in err[-1] and "paper" in err[-1] and "robust" in err[-1]
+    rc, err = _cli_error(capsys, ["simulate", "--profile", "robust", "--no-approach", "--out", str(tmp_path / "x")])
+    assert rc == 2 and len(err) == 1
+    assert err[0] == ("pmlum: error: 'approach' = false contradicts profile 'robust', which turns it on; "
+                      "use profile 'paper' to pick remedies one by one")
+    for base, expect in (('profile = "fast"', "'base.profile' unknown profile 'fast'; accepted: paper, robust"),
+                         ('profile = "robust"\nsettled = false', "'settled' = false contradicts profile 'robust'")):
+        f = tmp_path / "s.toml"
+        f.write_text(f'preset = "AAP1"\n[base]\n{base}\n[run]\nt_final = 1.0\n')
+        rc, err = _cli_error(capsys, ["sweep", str(f), "--dry-run"])
+        assert rc == 2 and len(err) == 1 and expect in err[0], err
+    f.write_text('preset = "AAP1"\n[base]\nprofile = "robust"\n[run]\nt_final = 1.0\n'
+                 '[axes.link_m_feedback]\nvalues = [0, 1]\n')
+    rc, err = _cli_error(capsys, ["sweep", str(f), "--dry-run"])
+    assert rc == 2 and "'axes.link_m_feedback' = 0 contradicts profile 'robust'" in err[0]
+
+
+def test_profile_is_a_categorical_sweep_axis():
+    from pmlum_jax.sweep import run_sweep
+
+    df = run_sweep({"preset": "AAP1", "run": {"dt": 0.01, "t_final": 30.0, "chunk_size": 4},
+                    "axes": {"profile": {"values": ["paper", "robust"]}, "case": {"values": ["A", "C"]}},
+                    "base": {"dist_joints": "active"}}, progress=False)
+    assert sorted(zip(df["profile"], df["case"])) == [("paper", "A"), ("paper", "C"), ("robust", "A"), ("robust", "C")]
+    c = df.set_index(["profile", "case"])
+    assert np.isnan(c.loc[("paper", "C"), "t1"]) and np.isfinite(c.loc[("robust", "C"), "t1"])  # the observer
+    assert np.isfinite(c.loc[("paper", "A"), "t1"]) and np.isfinite(c.loc[("robust", "A"), "t1"])

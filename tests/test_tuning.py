@@ -1,6 +1,5 @@
 """Gain tuning: exact gradients of the surrogate loss, Adam lowers it, outputs load and run."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
@@ -8,10 +7,8 @@ from jax.flatten_util import ravel_pytree
 import pmlum_jax as pj
 from pmlum_jax import tuning as T
 from pmlum_jax.cli import main
-from pmlum_jax.model import mass_and_bias
 from pmlum_jax.sweep import read_params
 
-from conftest import random_arm
 
 # small but complete: model error, a disturbance on every joint, per-joint gains and eta
 CFG = T.LossConfig(horizon=2.0, dt=0.05, K=2, n_sub=8, w_tau=1.0, w_pl=10.0)
