@@ -51,7 +51,7 @@ AXIS_KINDS = ("values", "linspace", "uniform", "normal")
 ARM_FIELDS = ("m", "L", "l", "J")
 METRICS = ("t1", "t_switch", "n_cycles", "n_approach", "t_first_entry", "t_converged", "final_endpoint_error", "max_abs_tau",
            "A_first", "T_first", "q_pl_cycle1", "v_pl_cycle1")
-THROUGHPUT_ESTIMATE = 6e6  # trajectory-steps/s, float64, measured by `pmlum bench` on 2 cores
+CALIBRATION_STEPS = 50  # steps of the dry run's timing of one chunk
 
 
 # ----------------------------------------------------------------------------- definition
@@ -647,12 +647,26 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def dry_run(d: dict) -> str:
-    """Row count, chunking and a time estimate, without computing anything."""
+    """Row count, chunking and a time estimate measured on this machine.
+
+    The estimate times one chunk of the sweep's shape for :data:`CALIBRATION_STEPS` steps:
+    its first call (compile and run) and its second (run only) give the compile time, paid
+    once per link count, and the throughput of the whole sweep.
+    """
     rows = build_rows(d)
     chunks = plan_chunks(d, rows)
     n_steps = n_steps_for(d["run"]["t_final"], d["run"]["dt"])
-    est = len(rows) * n_steps / THROUGHPUT_ESTIMATE + 5 * len(_groups(d, rows))
+    short = dict(d, run=dict(d["run"], t_final=CALIBRATION_STEPS * d["run"]["dt"]))
+    times = []
+    for _ in range(2):
+        t = time.perf_counter()
+        run_chunk(short, rows.loc[chunks[0]])
+        times.append(time.perf_counter() - t)
+    size = max(d["run"]["chunk_size"], 2)
+    rate = size * CALIBRATION_STEPS / times[1]
+    compile_s = max(times[0] - times[1], 0.0)
+    est = len(chunks) * size * n_steps / rate + compile_s * len(_groups(d, rows))
     return (f"{d['source']}: {len(rows)} rows ({', '.join(d['axes']) or 'no axes'}), "
             f"{len(chunks)} chunks of <= {d['run']['chunk_size']}, {n_steps} steps of "
-            f"{d['run']['dt']} s each; estimated {est:.0f} s on a 2-core machine "
-            f"(at ~{THROUGHPUT_ESTIMATE:.0e} trajectory-steps/s plus compile)")
+            f"{d['run']['dt']} s each; estimated {est:.0f} s here (measured now: {rate:.2g} "
+            f"trajectory-steps/s over one chunk, compile {compile_s:.1f} s per link count)")
