@@ -449,7 +449,7 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
     groups = list(df.groupby(["eta1", "eta2"], sort=False))
     ncol = min(len(groups), 2)
     nrow = -(-len(groups) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(6.4 * ncol, 4.6 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(6.4 * ncol, 4.6 * nrow), squeeze=False, layout="constrained")
     for ax, ((e1, e2), g) in zip(axes.flat, groups):
         ax.set_facecolor(GREY)
         adm = g["admissible"].to_numpy(bool)
@@ -517,7 +517,6 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
             f"converged = in tolerance from t_converged to the horizon, within " \
             f"{int(df['n_cycles_max'].iloc[0])} cycles)"
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / fig.get_figheight()))
     return fig
 
 
@@ -550,5 +549,5 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
         title = (f"{df['preset'].iloc[0]}: one steering cycle vs eta1, eta2 (eqs. 27, 36, 41, 43; "
                  f"dt {df['dt'].iloc[0]:g} s; dots: T < {MIN_STEPS_PER_CYCLE} dt)")
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / fig.get_figheight()))
+    fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.18 * (title.count("\n") + 1)) / fig.get_figheight()))
     return fig
