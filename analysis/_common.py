@@ -74,7 +74,8 @@ def machine_line(c: dict | None = None) -> str:
 
 
 def md(df: pd.DataFrame, floatfmt=".3g") -> str:
-    """A DataFrame as a Markdown table, NaN shown as n/a."""
+    """A DataFrame as a Markdown table, NaN shown as n/a, integer columns as integers."""
+    df = df.assign(**{c: df[c].astype(str) for c in df.columns if pd.api.types.is_integer_dtype(df[c])})
     return df.to_markdown(index=False, floatfmt=floatfmt).replace(" nan ", " n/a ")
 
 

@@ -3,7 +3,7 @@
 Every user error is reported as one line ``pmlum: error: ...`` with exit code 2.
 
 One module per command group holds its argparse code and its ``cmd_*`` function:
-:mod:`.simulate` (``simulate``, ``paper``), :mod:`.sweep`, :mod:`.bench`, :mod:`.report`,
+:mod:`.simulate` (``simulate``, ``paper``), :mod:`.sweep`, :mod:`.report`,
 :mod:`.roa` and :mod:`.tune`. Each has ``register(subparsers)``, which adds its subcommands;
 a subcommand's ``func(args)`` raises ``ValueError``/``UserError`` for bad input (one line,
 exit 2). The library modules never import this package.
@@ -15,9 +15,9 @@ import argparse
 import os
 import sys
 
-from . import bench, report, roa, simulate, sweep, tune
+from . import report, roa, simulate, sweep, tune
 
-_GROUPS = (simulate, sweep, bench, report, roa, tune)
+_GROUPS = (simulate, sweep, report, roa, tune)
 
 
 def build_parser() -> argparse.ArgumentParser:

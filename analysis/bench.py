@@ -1,0 +1,306 @@
+"""Throughput of the two-stage closed loop against baselines run alongside (a study of this
+project, not a user tool: it measures the machine it runs on).
+
+Measures, in one process, the full hybrid AAP1 closed loop (stage 1, switching, steering with
+``sb_margin = 0.3`` and link-m feedback; random initial angles) as trajectory-steps per
+second through the public :func:`pmlum_jax.rollout_batch`, at batch 1, 256 and 4096 in
+float64 and float32 (compile time apart, median of repeats), against baselines implemented
+here (:data:`BASELINES`; each a function ``(batch, n_steps) -> {"run_s", "rate"}`` that can be
+added to):
+
+* ``numpy vectorised RK4``: the same plant and PFL stage-1 controller, vectorised over the
+  batch, with the stage-1 law only (no switching logic, no steering input), so it does less
+  work per step than the JAX loop;
+* ``scipy solve_ivp loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-8) per trajectory on the same
+  stage-1 closed loop, counted in equivalent steps of ``dt``.
+
+Then the sweep targets: a 10 000-row, 150 s AAP1 sweep at dt = 10 ms (wall time), one 150 s
+paper run at dt = 1 ms, and the peak resident memory of a 100 000-row sweep (a separate
+process; memory is flat in the horizon, so a 1 s horizon is used). Writes
+``performance.md`` and ``performance/bench.csv``.
+
+    python -m analysis.bench [--quick] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from pmlum_jax.cases import PAPER, paper_case
+from pmlum_jax.model import mass_and_bias, preset
+from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_batch
+from pmlum_jax.sweep import run_sweep
+
+from ._common import ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser
+
+NAME = "performance"
+QD = np.array(PAPER["AAP1"]["q_d"])
+Q0 = np.array(PAPER["AAP1"]["q0"])
+DT = 0.01
+P_GAIN, D_GAIN = 1.01, 1.775  # the paper's AAP1 case A gains
+
+
+def _scenarios(batch: int, dtype):
+    rng = np.random.default_rng(0)
+    base = make_scenario(preset("AAP1"), Q0, QD, P=P_GAIN, D=D_GAIN, sb_margin=0.3, link_m_feedback=True,
+                         dt=DT, dtype=dtype)
+    scn = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) + 0, base)
+    return scn._replace(q0=scn.q0 + jnp.asarray(rng.normal(0, 0.2, (batch, 3)), scn.q0.dtype))
+
+
+def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3) -> dict:
+    """``rollout_batch`` on ``batch`` AAP1 trajectories: compile s (first call minus the median
+    run), median run s of ``repeats`` further calls, trajectory-steps/s."""
+    scn = _scenarios(batch, dtype)
+    devices = jax.devices()
+    if len(devices) > 1 and batch % len(devices) == 0:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        scn = jax.device_put(scn, NamedSharding(Mesh(np.array(devices), ("b",)), PartitionSpec("b")))
+    t = time.perf_counter()
+    jax.block_until_ready(rollout_batch(scn, n_steps))
+    first = time.perf_counter() - t
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(rollout_batch(scn, n_steps))
+        runs.append(time.perf_counter() - t)
+    run_s = float(np.median(runs))
+    return dict(compile_s=max(first - run_s, 0.0), run_s=run_s, rate=batch * n_steps / run_s)
+
+
+def coefficients(arm) -> np.ndarray:
+    """``c_ij`` of the absolute-angle mass matrix ``Ma_ij = c_ij cos(theta_i - theta_j)`` in NumPy:
+    ``c_ii = m_i l_i^2 + J_i + L_i^2 sum_{k>i} m_k``, ``c_ij = L_i (m_j l_j + L_j sum_{k>j} m_k)``
+    for i < j (docs/method.md §1); checked against :func:`pmlum_jax.model.mass_and_bias`."""
+    m, L, l, J = (np.asarray(a, float) for a in arm)
+    n = len(m)
+    outer = np.array([m[i + 1:].sum() for i in range(n)])
+    w = m * l + L * outer
+    c = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            c[i, j] = m[i] * l[i] ** 2 + J[i] + L[i] ** 2 * outer[i] if i == j else L[min(i, j)] * w[max(i, j)]
+    return c
+
+
+def _numpy_mass_bias(c, q, qd):
+    th = np.cumsum(q, 1)
+    s, co = np.sin(th), np.cos(th)
+    cosd = co[:, :, None] * co[:, None, :] + s[:, :, None] * s[:, None, :]
+    sind = s[:, :, None] * co[:, None, :] - co[:, :, None] * s[:, None, :]
+    n = q.shape[1]
+    S = np.tril(np.ones((n, n)))
+    M = np.einsum("ki,bij,jl->bkl", S.T, c * cosd, S)
+    H = np.einsum("bij,bj->bi", c * sind, np.cumsum(qd, 1) ** 2) @ S
+    return M, H
+
+
+def _numpy_field(c, P, D, q_d, q, qd):
+    """Vectorised plant + PFL stage-1 controller (exact model), q and qd of shape (B, n)."""
+    M, H = _numpy_mass_bias(c, q, qd)
+    v = -P * (q[:, :-1] - q_d[:-1]) - D * qd[:, :-1]
+    qdd_p = -(np.einsum("bj,bj->b", M[:, -1, :-1], v) + H[:, -1]) / M[:, -1, -1]
+    return np.concatenate([v, qdd_p[:, None]], 1)
+
+
+def check_numpy_model(tol=1e-12) -> float:
+    """Largest difference of the NumPy M, H from the library's at random AAP1 states."""
+    arm, c = preset("AAP1"), coefficients(preset("AAP1"))
+    rng = np.random.default_rng(1)
+    q, qd = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
+    M, H = _numpy_mass_bias(c, q, qd)
+    err = 0.0
+    for i in range(4):
+        Mj, Hj = mass_and_bias(arm, jnp.asarray(q[i]), jnp.asarray(qd[i]))
+        err = max(err, float(np.abs(M[i] - np.asarray(Mj)).max()), float(np.abs(H[i] - np.asarray(Hj)).max()))
+    if err > tol:
+        raise AssertionError(f"NumPy baseline model differs from pmlum_jax.model by {err:g}")
+    return err
+
+
+def bench_numpy(batch: int, n_steps: int) -> dict:
+    c = coefficients(preset("AAP1"))
+    rng = np.random.default_rng(0)
+    q = Q0 + rng.normal(0, 0.2, (batch, 3))
+    qd = np.zeros_like(q)
+    f = lambda t, q, qd: _numpy_field(c, P_GAIN, D_GAIN, QD, q, qd)  # noqa: E731
+    t0 = time.perf_counter()
+    for k in range(n_steps):
+        t = k * DT
+        a1 = f(t, q, qd)
+        q2, v2 = q + DT / 2 * qd, qd + DT / 2 * a1
+        a2 = f(t + DT / 2, q2, v2)
+        q3, v3 = q + DT / 2 * v2, qd + DT / 2 * a2
+        a3 = f(t + DT / 2, q3, v3)
+        q4, v4 = q + DT * v3, qd + DT * a3
+        a4 = f(t + DT, q4, v4)
+        q, qd = (q + DT / 6 * (qd + 2 * v2 + 2 * v3 + v4), qd + DT / 6 * (a1 + 2 * a2 + 2 * a3 + a4))
+    run_s = time.perf_counter() - t0
+    return dict(run_s=run_s, rate=batch * n_steps / run_s)
+
+
+def bench_scipy(n_traj: int, n_steps: int) -> dict:
+    from scipy.integrate import solve_ivp
+
+    c = coefficients(preset("AAP1"))
+    t_final = n_steps * DT
+
+    def rhs(t, y):
+        return np.concatenate([y[3:], _numpy_field(c, P_GAIN, D_GAIN, QD, y[None, :3], y[None, 3:])[0]])
+
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(n_traj):
+        y0 = np.concatenate([Q0 + rng.normal(0, 0.2, 3), np.zeros(3)])
+        solve_ivp(rhs, (0, t_final), y0, method="RK45", rtol=1e-8, atol=1e-10)
+    run_s = time.perf_counter() - t0
+    return dict(run_s=run_s, rate=n_traj * n_steps / run_s)
+
+
+# name: (function (batch, n_steps) -> dict, batch, n_steps full, n_steps quick); the first is the
+# reference of the "x ..." columns. Another baseline (e.g. Numba) is one more entry here.
+BASELINES = {
+    "numpy vectorised RK4": (bench_numpy, 4096, 100, 20),
+    "scipy solve_ivp loop": (bench_scipy, 4, 1500, 500),
+}
+
+
+def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> dict:
+    """One paper AAP1 case A run (metrics only): compile s (first call minus the median run)
+    and median run s."""
+    c = paper_case("AAP1", "A")
+    c.pop("meta")
+    scn = make_scenario(c.pop("arm"), c.pop("q0"), c.pop("q_d"), **c, dt=dt)
+    n = n_steps_for(t_final, dt)
+    t = time.perf_counter()
+    jax.block_until_ready(rollout(scn, n))
+    first = time.perf_counter() - t
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(rollout(scn, n))
+        runs.append(time.perf_counter() - t)
+    run_s = float(np.median(runs))
+    return dict(compile_s=max(first - run_s, 0.0), run_s=run_s)
+
+
+def sweep_definition(rows: int, t_final: float, chunk_size: int = 2048) -> dict:
+    return {"name": "bench", "seed": 0, "preset": "AAP1", "case": "A",
+            "base": {"sb_margin": 0.3, "link_m_feedback": True},
+            "run": {"dt": DT, "t_final": t_final, "chunk_size": chunk_size, "samples": rows},
+            "axes": {"q0_3": {"uniform": [0.5, 1.1]}, "qd0_3": {"uniform": [-0.05, 0.05]}}}
+
+
+def peak_memory_mb(rows: int) -> float:
+    """Peak RSS of a fresh process running a ``rows``-row sweep (1 s horizon), in MB.
+
+    Read from the child's own ``VmHWM``: ``ru_maxrss`` would carry the parent's peak over
+    the fork.
+    """
+    code = ("import json, re, pmlum_jax.sweep as s, analysis.bench as b; "
+            f"df = s.run_sweep(b.sweep_definition({rows}, 1.0), progress=False); "
+            "kb = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1)); "
+            "print(json.dumps([len(df), kb]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    n, kb = json.loads(out.stdout.strip().splitlines()[-1])
+    assert n == rows
+    return kb / 1024
+
+
+def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
+    """All measurements; ``quick`` shrinks every size for a smoke test (one JAX batch, no
+    single-run and memory measurements: each compilation costs seconds)."""
+    steps = 200 if quick else 1500
+    rows = []
+    sizes = ((jnp.float64, "float64", (8,)),) if quick else \
+        ((jnp.float64, "float64", (1, 256, 4096)), (jnp.float32, "float32", (1, 256, 4096)))
+    for dtype, name, batches in sizes:
+        for batch in batches:
+            r = bench_jax(batch, dtype, steps if batch > 1 else 10 * steps, repeats)
+            rows.append(dict(impl=f"jax {name}", batch=batch, **r))
+    for name, (fn, batch, n_full, n_quick) in BASELINES.items():
+        b = min(batch, 256) if quick and batch > 4 else (1 if quick else batch)
+        rows.append(dict(impl=name, batch=b, compile_s=0.0, **fn(b, n_quick if quick else n_full)))
+    df = pd.DataFrame(rows)
+    ref = df.set_index("impl")["rate"]
+    for name in BASELINES:
+        df[f"x {name.split()[0]}"] = df["rate"] / ref[name]
+    extra = {"numpy baseline model vs pmlum_jax.model (max abs diff)": check_numpy_model()}
+    if not quick:
+        single = bench_single(150.0, repeats=repeats)
+        extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"] = single["compile_s"]
+        extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
+    n_rows, horizon, chunk = (16, 2.0, 8) if quick else (10_000, 150.0, 2048)
+    t = time.perf_counter()
+    out = run_sweep(sweep_definition(n_rows, horizon, chunk), progress=False)
+    extra[f"sweep {n_rows} rows x {horizon:g} s at dt {DT} s: wall s (compile included)"] = time.perf_counter() - t
+    extra["sweep statuses"] = out["status"].value_counts().to_dict()
+    if not quick:
+        extra["peak RSS of a 100000-row sweep: MB"] = peak_memory_mb(100_000)
+    extra["devices"] = [str(d) for d in jax.devices()]
+    return df, extra
+
+
+def _v(v) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+
+def main(argv=None) -> dict:
+    p = parser(__doc__)
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median; default 3)")
+    a = p.parse_args(argv)
+    out = out_dir(a)
+    (out / NAME).mkdir(exist_ok=True)
+    clock = Timer()
+    c = cpu()
+    df, extra = run(quick=a.quick, repeats=a.repeats)
+    df.to_csv(out / NAME / "bench.csv", index=False)
+    table = df.rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)", "compile_s": "compile s"})
+    r = df.set_index(["impl", "batch"])["rate"]
+    big = max(b for i, b in r.index if i == "jax float64")
+    ref = df.set_index("impl")["rate"]
+    hs = c["host_settings"]
+    lines = [
+        "# Performance", "",
+        f"Measured by `python -m analysis.bench` on **{c['model']}** ({c['cores']} cores; ISA flags "
+        f"{c['isa']}; {c['system']}; {c['devices']} XLA host device(s); JAX {c['jax']}). XLA flags added by "
+        f"`import pmlum_jax`: {' '.join(hs.get('xla_flags_added', [])) or 'none'} (docs: `pmlum_jax/host.py`), "
+        "so XLA generates AVX code without FMA whatever the CPU offers, for bitwise-reproducible rows.", "",
+        "What is measured: the full two-stage AAP1 closed loop (stage 1, switching, steering with sb_margin = 0.3 "
+        "and link-m feedback; random initial angles) through `pmlum_jax.rollout_batch`, in trajectory-steps per "
+        f"second, compile time apart, median of {a.repeats} runs; against a NumPy RK4 vectorised over the batch "
+        "on the same plant and stage-1 PFL controller (without the switching logic and the steering input, so "
+        "it does less work per step) and a SciPy `solve_ivp` (RK45, rtol 1e-8) loop per trajectory on the "
+        "same stage-1 closed loop, counted in equivalent steps of dt = 10 ms. Medians; these shared machines "
+        "are noisy, read the numbers to about 10 %.", "",
+        md(table), "",
+        f"- float64 at batch {big}: **{r[('jax float64', big)]:.3g} trajectory-steps/s**, "
+        f"{r[('jax float64', big)] / ref['numpy vectorised RK4']:.3g} x the NumPy baseline and "
+        f"{r[('jax float64', big)] / ref['scipy solve_ivp loop']:.3g} x the SciPy loop"
+        + (f"; float32 {r[('jax float32', big)]:.3g}." if ("jax float32", big) in r.index else "."),
+    ]
+    lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
+    notes = []
+    if ("jax float64", 1) in r.index:
+        notes.append(f"At batch 1 the JAX loop runs {r[('jax float64', 1)]:.3g} trajectory-steps/s, "
+                     f"{r[('jax float64', 1)] / ref['numpy vectorised RK4']:.2g} x the vectorised NumPy baseline: "
+                     "a single trajectory pays XLA's per-kernel overhead each step; the batch amortises it.")
+    lines += [""] + notes + ["",
+              f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv)."]
+    lines += footer("bench", a.quick, clock())
+    (out / f"{NAME}.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return dict(table=df, extra=extra, cpu=c, page=out / f"{NAME}.md", machine=machine_line(c))
+
+
+if __name__ == "__main__":
+    main()
