@@ -80,7 +80,7 @@ def test_the_checker_sees_every_form_of_importing_the_cli():
 
 def test_no_library_module_imports_the_cli():
     files = [p for p in _library_files() if p not in ENTRY_POINTS]
-    assert PKG / "sweep.py" in files and PKG / "__init__.py" in files
+    assert PKG / "sweep" / "run.py" in files and PKG / "__init__.py" in files
     bad = [str(p.relative_to(PKG.parent)) for p in files
            if _imports_cli(imported_modules(p.read_text(), _package(p)))]
     assert not bad, f"library modules importing pmlum_jax.cli: {bad}"

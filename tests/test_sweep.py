@@ -180,7 +180,7 @@ def test_params_file_overrides_the_base(tmp_path):
     params.write_text("[base]\nP = 3.5\nD = 2.5\n")
     from pmlum_jax.sweep import read_params
     d = load_definition(grid_def(axes={"eta1": {"values": [0.5]}}), read_params(params))
-    assert d["base"]["P"] == 3.5 and d["base"]["sb_margin"] == 0.3
+    assert d.base["P"] == 3.5 and d.base["sb_margin"] == 0.3
     df = run_sweep(d, progress=False)
     # with P = 3.5, D = 2.5 (overdamped) the stage-1 t1 is the closed form of those gains
     e0 = np.array([0.7, 0.6]) - np.array(QD[:2])

@@ -30,7 +30,7 @@ def cmd_sweep(a):
     params = read_params(a.params) if a.params else None
     d = load_definition(a.file, params)
     for key in params or ():
-        shadow = [ax for ax in d["axes"] if ax == key or (key in ("P", "D") and ax.startswith(key + "_"))]
+        shadow = [ax for ax in d.axes if ax == key or (key in ("P", "D") and ax.startswith(key + "_"))]
         if shadow:
             print(f"pmlum: warning: --params: '{key}' is an axis of {a.file}"
                   f"{' (' + ', '.join(shadow) + ')' if shadow != [key] else ''}, the file's value is not used",
@@ -38,11 +38,11 @@ def cmd_sweep(a):
     if a.chunk_size is not None:
         if a.chunk_size < 1:
             raise UserError(f"'--chunk-size' must be >= 1, got {a.chunk_size}")
-        d = dict(d, run=dict(d["run"], chunk_size=a.chunk_size))
+        d = d.with_run(chunk_size=a.chunk_size)
     if a.dry_run:
         print(dry_run(d))
         return
-    out = Path(a.out) if a.out else Path("results") / d["name"]
+    out = Path(a.out) if a.out else Path("results") / d.name
     try:
         df = run_sweep(d, out, scheduler=a.scheduler, executor=a.executor, overwrite=a.overwrite,
                        progress=not a.no_progress)

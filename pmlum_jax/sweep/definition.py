@@ -1,0 +1,330 @@
+"""Sweep definitions: the TOML schema, its validation and the typed, frozen definition.
+
+A definition (see ``sweeps/*.toml`` and the README) names the arm (a paper preset or explicit
+links), a base case (``[base]``: scenario keys and every controller parameter of
+:data:`pmlum_jax.params.CONTROL`, ``profile`` included), the run settings and the **axes**:
+grids (``values`` or ``linspace``, combined as a Cartesian product, or zipped within a ``zip``
+group), random draws (``uniform`` or ``normal`` with optional bounds, ``samples`` draws per grid
+point) and the categorical ``preset``, ``case`` and ``profile``. :func:`load_definition` checks
+everything before any computation and returns a :class:`SweepDefinition`, which builds its rows
+and base scenarios once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import UserError
+from ..model import PRESETS, Arm
+from ..params import CONTROL, PROFILES, SCALARS, check_profile
+from ..simulation import n_steps_for
+
+TOP_KEYS = ("name", "seed", "preset", "arm", "case", "base", "run", "axes")
+RUN_KEYS = {"dt": 0.01, "t_final": 150.0, "chunk_size": 1024, "samples": 1, "float32": False}
+SCENARIO_KEYS = ("q0", "qd0", "q_d", "target", "ik_seed", "dist", "dist_joints", "dist_t0", "steer_start",
+                 "q0_signs", "vel_sign")
+PARAM_KEYS = ("profile",) + tuple(p.name for p in CONTROL)  # the keys of a parameter file's [base]
+BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS
+CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
+AXIS_KINDS = ("values", "linspace", "uniform", "normal")
+ARM_FIELDS = ("m", "L", "l", "J")
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    """One validated axis: ``grid`` (``values``, optionally ``zip``), ``uniform`` (``low``,
+    ``high``) or ``normal`` (``mean``, ``std``, bounds ``low``, ``high``)."""
+
+    kind: str
+    values: tuple = ()
+    low: float = 0.0
+    high: float = 0.0
+    mean: float = 0.0
+    std: float = 1.0
+    zip: str | None = None
+
+    def to_dict(self) -> dict:
+        keys = {"grid": ("values", "zip"), "uniform": ("low", "high"), "normal": ("mean", "std", "low", "high")}
+        out = {"kind": self.kind}
+        for k in keys[self.kind]:
+            v = getattr(self, k)
+            if v is not None:
+                out[k] = list(v) if k == "values" else v
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """``[run]``: step, horizon, rows per compiled call, draws per grid point, precision."""
+
+    dt: float
+    t_final: float
+    chunk_size: int
+    samples: int
+    float32: bool
+
+    @property
+    def n_steps(self) -> int:
+        return n_steps_for(self.t_final, self.dt)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SweepDefinition:
+    """A validated sweep definition (from :func:`load_definition`); immutable.
+
+    ``rows`` (one per trajectory) and the base scenarios (:meth:`base_scenario`) are built on
+    first use and kept, so a sweep builds them once whatever the number of chunks.
+    """
+
+    name: str
+    source: str
+    seed: int
+    preset: str | None
+    arm: dict | None
+    case: str
+    run: RunSettings
+    base: dict
+    axes: dict
+    _bases: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict:
+        """The definition as plain data (the manifest's ``definition``)."""
+        d = {"name": self.name, "source": self.source, "seed": self.seed, "case": self.case,
+             "run": dataclasses.asdict(self.run), "base": dict(self.base),
+             "axes": {k: a.to_dict() for k, a in self.axes.items()}}
+        d.update({"preset": self.preset} if self.preset is not None else {"arm": self.arm})
+        return d
+
+    @property
+    def hash(self) -> str:
+        """Hash of everything that determines the rows and their results (not ``source``)."""
+        keep = {k: v for k, v in self.to_dict().items() if k != "source"}
+        return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+
+    def with_run(self, **changes) -> SweepDefinition:
+        """The same definition with other run settings (e.g. ``chunk_size``)."""
+        return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes), _bases={})
+
+    @functools.cached_property
+    def rows(self) -> pd.DataFrame:
+        """One row per trajectory (:func:`pmlum_jax.sweep.rows.build_rows`)."""
+        from .rows import build_rows
+
+        return build_rows(self)
+
+    def base_scenario(self, preset_name, case: str, profile: str):
+        """``(scenario, dist mask)`` of one (preset, case, profile), built once."""
+        key = (preset_name, case, profile)
+        if key not in self._bases:
+            from .rows import make_base_scenario
+
+            self._bases[key] = make_base_scenario(self, preset_name, case, profile)
+        return self._bases[key]
+
+
+def axis_names(n: int) -> list[str]:
+    m = n - 1
+    return (list(CATEGORICAL) + ["P", "D", "dist", "dist_t0", "model_error", "steer_start"]
+            + [f"model_error_{f}" for f in ARM_FIELDS] + list(SCALARS)
+            + [f"q0_{i}" for i in range(1, n + 1)] + [f"qd0_{i}" for i in range(1, n + 1)]
+            + [f"P_{i}" for i in range(1, m + 1)] + [f"D_{i}" for i in range(1, m + 1)])
+
+
+def load_definition(source, base=None) -> SweepDefinition:
+    """Resolve a sweep definition (a TOML path, a dict or a :class:`SweepDefinition`) and
+    validate it: rows, base scenarios and every axis value are checked here.
+
+    ``base``: entries that replace the definition's ``[base]`` ones (e.g. the ``[base]`` of a
+    ``pmlum tune`` result). Raises :class:`~pmlum_jax.errors.UserError` naming the file and the
+    key before any computation.
+    """
+    if isinstance(source, SweepDefinition):
+        return source if not base else load_definition(dict(source.to_dict(), base=dict(source.base, **base)))
+    if isinstance(source, (str, Path)):
+        where, raw = str(source), read_toml(source)
+    else:
+        where, raw = "<dict>", dict(source)
+    if base:
+        raw["base"] = dict(raw.get("base", {}), **base)
+
+    def fail(key, msg):
+        raise UserError(f"{where}: '{key}' {msg}")
+
+    for key in raw:
+        if key not in TOP_KEYS:
+            fail(key, f"is not a known key; accepted: {', '.join(TOP_KEYS)}")
+    d = {"name": str(raw.get("name", Path(where).stem)), "source": where, "preset": None, "arm": None}
+    d["seed"] = raw.get("seed", 0)
+    if not isinstance(d["seed"], int) or isinstance(d["seed"], bool) or d["seed"] < 0:
+        fail("seed", f"must be a non-negative integer, got {d['seed']!r}")
+    if ("preset" in raw) == ("arm" in raw):
+        fail("preset", "or 'arm' must be given, exactly one of them")
+    if "arm" in raw:
+        arm = raw["arm"]
+        if not isinstance(arm, dict) or set(arm) != set(ARM_FIELDS):
+            fail("arm", f"must be a table with exactly the keys {', '.join(ARM_FIELDS)}")
+        try:
+            Arm(*(arm[f] for f in ARM_FIELDS))
+        except ValueError as e:
+            fail("arm", f"is invalid: {e}")
+        d["arm"] = {f: [float(x) for x in arm[f]] for f in ARM_FIELDS}
+    else:
+        if not isinstance(raw["preset"], str) or raw["preset"].upper() not in PRESETS:
+            fail("preset", f"must be one of {', '.join(PRESETS)}, got {raw['preset']!r}")
+        d["preset"] = raw["preset"].upper()
+    d["case"] = str(raw.get("case", "A")).upper()
+    if d["case"] not in ("A", "B", "C"):
+        fail("case", f"must be A, B or C, got {raw.get('case')!r}")
+
+    for table in ("run", "base", "axes", "arm"):
+        if table in raw and not isinstance(raw[table], dict):
+            fail(table, f"must be a table ([{table}]), got {raw[table]!r}")
+    run = dict(RUN_KEYS)
+    for key, value in raw.get("run", {}).items():
+        if key not in RUN_KEYS:
+            fail(f"run.{key}", f"is not a known key; accepted: {', '.join(RUN_KEYS)}")
+        run[key] = value
+    for key in ("dt", "t_final"):
+        if not isinstance(run[key], (int, float)) or isinstance(run[key], bool) or run[key] <= 0:
+            fail(f"run.{key}", f"must be a number > 0, got {run[key]!r}")
+    for key in ("chunk_size", "samples"):
+        if not isinstance(run[key], int) or isinstance(run[key], bool) or run[key] < 1:
+            fail(f"run.{key}", f"must be an integer >= 1, got {run[key]!r}")
+    if not isinstance(run["float32"], bool):
+        fail("run.float32", f"must be true or false, got {run['float32']!r}")
+    try:
+        n_steps_for(run["t_final"], run["dt"])
+    except ValueError as e:
+        raise UserError(f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")) from None
+    d["run"] = RunSettings(**run)
+
+    base = raw.get("base", {})
+    if not isinstance(base, dict):
+        fail("base", "must be a table")
+    for key in base:
+        if key not in BASE_KEYS:
+            fail(f"base.{key}", f"is not a known key; accepted: {', '.join(BASE_KEYS)}")
+    if "target" in base and "q_d" in base:
+        fail("base.target", "and base.q_d exclude each other")
+    if "arm" in raw:
+        for key in ("case", "q0_signs", "vel_sign"):
+            if key in raw or key in base:
+                fail(key, "applies to the paper presets only, not to an explicit [arm]")
+    d["base"] = dict(base)
+
+    presets = [d["preset"]]
+    axes = raw.get("axes", {})
+    if not isinstance(axes, dict):
+        fail("axes", "must be a table of tables, e.g. [axes.eta1]")
+    d["axes"] = {name: Axis(**dict(spec, values=tuple(spec.get("values", ()))))
+                 for name, spec in ((n, _check_axis(n, sp, fail)) for n, sp in axes.items())}
+    if "preset" in d["axes"]:
+        if d["arm"] is not None:
+            fail("axes.preset", "cannot vary with an explicit [arm]")
+        presets = list(d["axes"]["preset"].values)
+    link_counts = {len(PRESETS[p]) if p else len(d["arm"]["m"]) for p in presets}
+    for name in d["axes"]:
+        if not all(name in axis_names(n) for n in link_counts):
+            fail(f"axes.{name}", f"is not a sweepable parameter; accepted: "
+                                 f"{', '.join(axis_names(min(link_counts)))}")
+    if "profile" in base:
+        try:
+            check_profile(base["profile"])
+        except UserError as e:
+            fail("base.profile", str(e))
+    from .rows import base_keys, check_rows
+
+    sweep = SweepDefinition(**d)
+    # Build every base once: bad base values, contradictions and unreachable targets fail here.
+    for p in presets:
+        for c, prof in base_keys(sweep):
+            try:
+                sweep.base_scenario(p, c, prof)
+            except ValueError as e:
+                raise UserError(f"{where}: [base] {e}") from None
+    check_rows(sweep, sweep.rows, fail)
+    return sweep
+
+
+def read_toml(path) -> dict:
+    """A TOML file as a dict; unreadable or invalid files raise a one-line
+    :class:`~pmlum_jax.errors.UserError`."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as e:
+        raise UserError(f"{path}: cannot read ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML ({e})") from None
+
+
+def read_params(path) -> dict:
+    """The ``[base]`` table of a parameter TOML file, keys checked against :data:`PARAM_KEYS`."""
+    base = read_toml(path).get("base")
+    if not isinstance(base, dict):
+        raise UserError(f"{path}: needs a [base] table with any of {', '.join(PARAM_KEYS)}")
+    bad = sorted(set(base) - set(PARAM_KEYS))
+    if bad:
+        raise UserError(f"{path}: unknown key '{bad[0]}' in [base]; accepted: {', '.join(PARAM_KEYS)}")
+    return base
+
+
+def _check_axis(name, spec, fail) -> dict:
+    key = f"axes.{name}"
+    if not isinstance(spec, dict):
+        fail(key, "must be a table, e.g. [axes.eta1] values = [0.1, 0.5]")
+    kinds = [k for k in spec if k in AXIS_KINDS]
+    extra = sorted(set(spec) - set(AXIS_KINDS) - {"zip"})
+    if extra:
+        fail(f"{key}.{extra[0]}", f"is not a known key; accepted: {', '.join(AXIS_KINDS)}, zip")
+    if len(kinds) != 1:
+        fail(key, f"needs exactly one of {', '.join(AXIS_KINDS)}")
+    kind = kinds[0]
+    v = spec[kind]
+    categorical = name in CATEGORICAL
+    if categorical and kind != "values":
+        fail(key, "takes 'values' only (a list of names)")
+    if kind == "values":
+        if not isinstance(v, list) or not v:
+            fail(f"{key}.values", "must be a non-empty list")
+        if categorical:
+            accepted = CATEGORICAL[name]
+            v = [str(x).lower() if name == "profile" else str(x).upper() for x in v]
+            bad = [x for x in v if x not in accepted]
+            if bad:
+                fail(f"{key}.values", f"has '{bad[0]}'; accepted: {', '.join(accepted)}")
+        elif not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            fail(f"{key}.values", f"must be numbers, got {v!r}")
+        out = {"kind": "grid", "values": v if categorical else [float(x) for x in v]}
+    elif kind == "linspace":
+        if (not isinstance(v, list) or len(v) != 3 or not isinstance(v[2], int) or v[2] < 1
+                or not all(isinstance(x, (int, float)) for x in v[:2])):
+            fail(f"{key}.linspace", f"must be [start, stop, count] with an integer count >= 1, got {v!r}")
+        out = {"kind": "grid", "values": [float(x) for x in np.linspace(v[0], v[1], v[2])]}
+    elif kind == "uniform":
+        if not isinstance(v, list) or len(v) != 2 or not all(isinstance(x, (int, float)) for x in v) or v[0] >= v[1]:
+            fail(f"{key}.uniform", f"must be [low, high] with low < high, got {v!r}")
+        out = {"kind": "uniform", "low": float(v[0]), "high": float(v[1])}
+    else:
+        if (not isinstance(v, dict) or set(v) - {"mean", "std", "low", "high"} or not {"mean", "std"} <= set(v)
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())):
+            fail(f"{key}.normal", f"must be a table of numbers mean, std and optional low, high, got {v!r}")
+        if v["std"] <= 0:
+            fail(f"{key}.normal.std", f"must be > 0, got {v['std']}")
+        lo, hi = float(v.get("low", -np.inf)), float(v.get("high", np.inf))
+        if lo >= hi:
+            fail(f"{key}.normal", f"needs low < high, got low={lo} high={hi}")
+        out = {"kind": "normal", "mean": float(v["mean"]), "std": float(v["std"]), "low": lo, "high": hi}
+    if "zip" in spec:
+        if out["kind"] != "grid":
+            fail(f"{key}.zip", "applies to grid axes (values or linspace) only")
+        out["zip"] = str(spec["zip"])
+    return out

@@ -1,0 +1,235 @@
+"""Rows of a sweep and their scenarios: one row per trajectory, stacked into batches.
+
+Grid axes form a Cartesian product; random axes draw per row from a key derived from
+``(seed, row)``, so a row can be re-run alone and gives the same result. A chunk of rows
+becomes one stacked :class:`~pmlum_jax.simulation.Scenario`: the base scenario of the row's
+(preset, case, profile) with the axis values written into its leaves.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from ..cases import PAPER, disturbance_vector, paper_case
+from ..errors import UserError
+from ..ik import solve_ik
+from ..model import Arm, scale_arm
+from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_values
+from ..simulation import cast, make_scenario
+from .definition import ARM_FIELDS, CATEGORICAL, PARAM_KEYS
+
+if TYPE_CHECKING:
+    from .definition import SweepDefinition
+
+SWITCHES = tuple(p.name for p in CONTROL if p.kind == "switch")
+
+
+def build_rows(d: SweepDefinition) -> pd.DataFrame:
+    """One row per trajectory: ``row`` and one column per axis.
+
+    Grid axes form a Cartesian product (axes sharing a ``zip`` label advance together);
+    each grid point is repeated ``run.samples`` times; random axes are drawn per row from
+    ``fold_in(fold_in(PRNGKey(seed), row), axis index)``.
+    """
+    grid = {k: v for k, v in d.axes.items() if v.kind == "grid"}
+    factors, groups = [], {}
+    for name, ax in grid.items():
+        if ax.zip is not None:
+            groups.setdefault(ax.zip, []).append(name)
+        else:
+            factors.append([name])
+    for label, names in groups.items():
+        lengths = {len(grid[n].values) for n in names}
+        if len(lengths) != 1:
+            raise UserError(f"{d.source}: axes zipped as '{label}' ({', '.join(names)}) "
+                            f"must have equal lengths, got {sorted(lengths)}")
+        factors.append(names)
+    cols = {}
+    if factors:
+        index_sets = [range(len(grid[f[0]].values)) for f in factors]
+        combos = np.array(list(itertools.product(*index_sets)), dtype=int).reshape(-1, len(factors))
+        for j, names in enumerate(factors):
+            for name in names:
+                cols[name] = np.asarray(grid[name].values, dtype=object)[combos[:, j]]
+        n_grid = len(combos)
+    else:
+        n_grid = 1
+    samples = d.run.samples
+    n_rows = n_grid * samples
+    frame = {"row": np.arange(n_rows)}
+    for name, v in cols.items():
+        col = np.repeat(v, samples)
+        frame[name] = col if name in CATEGORICAL else col.astype(float)
+    random_axes = [k for k, v in d.axes.items() if v.kind != "grid"]
+    if random_axes:
+        draws = np.asarray(_draw(d.seed, n_rows, tuple(
+            (v.kind, v.low, v.high, v.mean, v.std) for v in d.axes.values() if v.kind != "grid")))
+        for j, name in enumerate(random_axes):
+            frame[name] = draws[:, j]
+    frame["seed"] = np.full(n_rows, d.seed)
+    return pd.DataFrame(frame)
+
+
+def _draw(seed: int, n_rows: int, specs: tuple) -> jnp.ndarray:
+    def one(row):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), row)
+        vals = []
+        for j, (kind, low, high, mean, std) in enumerate(specs):
+            k = jax.random.fold_in(key, j)
+            if kind == "uniform":
+                vals.append(jax.random.uniform(k, (), minval=low, maxval=high))
+            else:
+                lo, hi = (low - mean) / std, (high - mean) / std
+                vals.append(mean + std * jax.random.truncated_normal(k, lo, hi))
+        return jnp.stack(vals)
+
+    return jax.vmap(one)(jnp.arange(n_rows))
+
+
+def base_keys(d: SweepDefinition) -> list[tuple[str, str]]:
+    """The (case, profile) pairs the rows of ``d`` start from."""
+    cases = d.axes["case"].values if "case" in d.axes else [d.case]
+    profiles = d.axes["profile"].values if "profile" in d.axes else [d.base.get("profile", "paper")]
+    return [(c, p) for c in dict.fromkeys(cases) for p in dict.fromkeys(profiles)]
+
+
+def make_base_scenario(d: SweepDefinition, preset_name, case: str, profile: str):
+    """The validated base scenario of one (preset, case, profile) and the disturbance joints
+    mask (use :meth:`SweepDefinition.base_scenario`, which builds each once)."""
+    base = d.base
+    dist_joints = base.get("dist_joints", "all")
+    if preset_name is not None and preset_name in PAPER:
+        kw = paper_case(preset_name, case, q0_signs=base.get("q0_signs"),
+                        vel_sign=base.get("vel_sign", 1.0), dist_joints=dist_joints)
+        kw.pop("meta")
+        arm = kw.pop("arm")
+    else:
+        arm = Arm(*(np.asarray(d.arm[f]) for f in ARM_FIELDS))
+        if "q0" not in base or not ("q_d" in base or "target" in base):
+            raise ValueError("an explicit [arm] needs base.q0 and base.q_d or base.target")
+        kw = {}
+    n = int(arm.m.shape[0])
+    if "target" in base:
+        kw["q_d"] = solve_ik(arm, base["target"], seed=int(base.get("ik_seed", 0))).q
+    for key in ("q0", "qd0", "q_d", "dist_t0", "steer_start") + tuple(p.name for p in CONTROL):
+        if key in base:
+            kw[key] = base[key]
+    mask = disturbance_vector(n, 1.0, dist_joints)
+    if "dist" in base:
+        kw["dist"] = float(base["dist"]) * mask
+    scn = make_scenario(arm, kw.pop("q0"), kw.pop("q_d"), **kw, dt=d.run.dt, profile=profile)
+    return scn, mask
+
+
+def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
+    """Stacked :class:`Scenario` of ``rows`` (all of one preset, so one link count)."""
+    preset_name = rows["preset"].iloc[0] if "preset" in rows else d.preset
+    B = len(rows)
+    cases = rows["case"] if "case" in rows else [d.case] * B
+    profiles = rows["profile"] if "profile" in rows else [d.base.get("profile", "paper")] * B
+    keys = list(zip(cases, profiles))
+    model_error = any(k.startswith("model_error") for k in d.axes)
+    leaves = {k: d.base_scenario(preset_name, *k) for k in dict.fromkeys(keys)}
+    mask = leaves[keys[0]][1]
+    pick = np.array([list(leaves).index(k) for k in keys])
+    per_case = [jax.tree.map(np.asarray, leaves[k][0]) for k in leaves]
+    batch = jax.tree.map(lambda *xs: np.stack(xs)[pick].copy(), *per_case)
+    q0, qd0 = batch.q0, batch.qd0
+    ctrl = batch.ctrl._asdict()
+    for name in rows.columns:
+        if name in ("row", "seed") or name in CATEGORICAL:
+            continue
+        v = rows[name].to_numpy(dtype=float)
+        if name.startswith("q0_"):
+            q0[:, int(name[3:]) - 1] = v
+        elif name.startswith("qd0_"):
+            qd0[:, int(name[4:]) - 1] = v
+        elif name in ("P", "D"):
+            ctrl[name][:] = v[:, None]
+        elif name[:2] in ("P_", "D_"):
+            ctrl[name[0]][:, int(name[2:]) - 1] = v
+        elif name in SWITCHES:
+            ctrl[name] = (v != 0).astype(float)  # as in params.check_value
+        elif name in SCALARS:
+            ctrl[name] = v
+        elif name == "dist":
+            batch = batch._replace(dist=v[:, None] * mask[None, :])
+        elif name == "steer_start":
+            batch = batch._replace(steer_start=(v != 0).astype(float))
+        elif name == "dist_t0":
+            batch = batch._replace(dist_t0=v)
+    batch = batch._replace(q0=q0, qd0=qd0, ctrl=type(batch.ctrl)(**ctrl))
+    if model_error:
+        nominal = batch.arm
+        scale = {f: np.ones_like(getattr(nominal, f)) for f in ARM_FIELDS}
+        for name in rows.columns:
+            if name == "model_error":
+                for f in ARM_FIELDS:
+                    scale[f] = scale[f] * (1 + rows[name].to_numpy(float))[:, None]
+            elif name.startswith("model_error_"):
+                f = name[len("model_error_"):]
+                scale[f] = scale[f] * (1 + rows[name].to_numpy(float))[:, None]
+        plant = scale_arm(nominal, **scale)
+        batch = batch._replace(arm=plant, arm_ctrl=nominal)
+    if d.run.float32:
+        batch = cast(batch, np.float32)
+    return batch, B
+
+
+def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
+    """Vectorised range checks of every axis value (from the declarations), before any compute."""
+    if len(rows) == 0:
+        fail("axes", "produce no rows")
+    profiles = rows["profile"] if "profile" in rows else pd.Series([d.base.get("profile", "paper")] * len(rows))
+    for name in rows.columns:
+        if name in ("row", "seed") or name in CATEGORICAL:
+            continue
+        v = rows[name].to_numpy(dtype=float)
+        key = f"axes.{name}"
+        param = name[0] if name[:2] in ("P_", "D_") else name
+        if param in PARAM_KEYS:
+            try:
+                check_values(param, v)
+            except UserError as e:
+                fail(key, str(e).split(" ", 1)[1])  # the message without its leading name
+            if param in SWITCHES:
+                on = {p: bool(BY_NAME[param].value(p)) for p in PROFILES}
+                off = (v == 0) & profiles.map(on).to_numpy()
+                if off.any():
+                    fail(key, f"= 0 contradicts profile '{profiles[off].iloc[0]}', which turns it on")
+        elif not np.all(np.isfinite(v)):
+            fail(key, "must be finite")
+        if name.startswith("model_error") and np.any(v <= -1):
+            fail(key, f"must be > -1 (a relative error), got min {v.min():g}")
+        if name == "dist_t0" and np.any(v < 0):
+            fail(key, "must be >= 0")
+    errors = [k for k in d.axes if k.startswith("model_error")]
+    if errors:
+        for _, group in groups(d, rows):
+            try:  # building the plant arms validates them (l <= L, all positive)
+                rows_scenario(d, group)
+            except ValueError as e:
+                fail(f"axes.{'/'.join(errors)}", f"gives an invalid plant for some rows: {e}")
+
+
+def groups(d: SweepDefinition, rows: pd.DataFrame):
+    """``(preset, rows)`` per link count: rows of different presets never share a chunk."""
+    if "preset" in rows:
+        return list(rows.groupby("preset", sort=False))
+    return [(d.preset, rows)]
+
+
+def plan_chunks(d: SweepDefinition, rows: pd.DataFrame) -> list[np.ndarray]:
+    """Row positions of each chunk; a chunk never mixes presets (link counts)."""
+    size = d.run.chunk_size
+    chunks = []
+    for _, group in groups(d, rows):
+        idx = group.index.to_numpy()
+        chunks += [idx[i:i + size] for i in range(0, len(idx), size)]
+    return chunks
