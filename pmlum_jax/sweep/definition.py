@@ -36,6 +36,7 @@ BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS
 CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
 AXIS_KINDS = ("values", "linspace", "uniform", "normal")
 ARM_FIELDS = ("m", "L", "l", "J")
+SWITCH_NAMES = tuple(p.name for p in CONTROL if p.kind == "switch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,6 +302,8 @@ def _check_axis(name, spec, fail) -> dict:
             bad = [x for x in v if x not in accepted]
             if bad:
                 fail(f"{key}.values", f"has '{bad[0]}'; accepted: {', '.join(accepted)}")
+        elif name in SWITCH_NAMES and all(isinstance(x, bool) or x in (0, 1) for x in v):
+            v = [float(x) for x in v]  # a switch: true/false or 1/0, as in [base]
         elif not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
             fail(f"{key}.values", f"must be numbers, got {v!r}")
         out = {"kind": "grid", "values": v if categorical else [float(x) for x in v]}

@@ -22,13 +22,10 @@ from ..ik import solve_ik
 from ..model import Arm, scale_arm
 from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_values
 from ..simulation import cast, make_scenario
-from .definition import ARM_FIELDS, CATEGORICAL, PARAM_KEYS
+from .definition import ARM_FIELDS, CATEGORICAL, PARAM_KEYS, SWITCH_NAMES
 
 if TYPE_CHECKING:
     from .definition import SweepDefinition
-
-SWITCHES = tuple(p.name for p in CONTROL if p.kind == "switch")
-
 
 def build_rows(d: SweepDefinition) -> pd.DataFrame:
     """One row per trajectory: ``row`` and one column per axis.
@@ -154,7 +151,7 @@ def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
             ctrl[name][:] = v[:, None]
         elif name[:2] in ("P_", "D_"):
             ctrl[name[0]][:, int(name[2:]) - 1] = v
-        elif name in SWITCHES:
+        elif name in SWITCH_NAMES:
             ctrl[name] = (v != 0).astype(float)  # as in params.check_value
         elif name in SCALARS:
             ctrl[name] = v
@@ -198,7 +195,7 @@ def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
                 check_values(param, v)
             except UserError as e:
                 fail(key, str(e).split(" ", 1)[1])  # the message without its leading name
-            if param in SWITCHES:
+            if param in SWITCH_NAMES:
                 on = {p: bool(BY_NAME[param].value(p)) for p in PROFILES}
                 off = (v == 0) & profiles.map(on).to_numpy()
                 if off.any():
