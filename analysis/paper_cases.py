@@ -98,12 +98,15 @@ def _passive_figure(traces: dict, t_final: float):
 
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for name, (t, v) in traces.items():
-        ax.plot(t, np.abs(v), label=name, lw=1)
+        # the envelope: largest |v| in each 1 s window (the raw trace oscillates with every cycle)
+        k = max(1, int(round(1.0 / (t[1] - t[0]))))
+        n = len(v) // k
+        env = np.abs(v[: n * k]).reshape(n, k).max(axis=1)
+        ax.step(t[: n * k : k], env, where="post", label=name, lw=1.3)
     ax.set_yscale("log")
-    ax.set_ylim(1e-4, None)
     ax.set_xlim(0, t_final)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("|PL velocity| [rad/s]")
+    ax.set_ylabel("largest |PL velocity| per second [rad/s]")
     ax.set_title("Case C, 0.002 N m on the passive joint only, robust profile: the PL is never at rest", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
@@ -144,13 +147,14 @@ def page(tabs: dict, long: pd.DataFrame, passive: pd.DataFrame, thr: pd.DataFram
         "## Side by side", "", md(side), "",
         "## What differs from the paper", "",
         f"- **t1 is not the paper's.** With the literal method t1 equals the closed-form solution of "
-        f"`e'' + D e' + P e = 0` (eq. 16) to {fmt(dev.max())} s in the eight cases A and B, and lies "
+        f"`e'' + D e' + P e = 0` (eq. 16) "
+        + ("to the step" if dev.max() <= dt * 1.01 else f"to {fmt(dev.max())} s") + " in the eight cases A and B, and lies "
         f"{fmt(late.min())} to {fmt(late.max())} s after the paper's t1. Under eq. 16 t1 depends only "
         f"on the gains, the initial errors and e1, e2, not on the arm; the thresholds e1 = e2 that "
         f"reproduce each paper t1 range from {fmt(thr['e_paper_t1'].min())} to {fmt(thr['e_paper_t1'].max())} "
         f"rad (table below), not the stated 1e-4, and no single value fits all eight. The robust profile's "
-        f"S_a thresholds (e1 = e2 = {fmt(m_e['e1'])}) bring t1 to {fmt(late_r.min())} to {fmt(late_r.max())} s "
-        f"from the paper's.",
+        f"S_a thresholds (e1 = e2 = {fmt(m_e['e1'])}) put t1 between {fmt(late_r.min())} and {fmt(late_r.max())} s "
+        f"from the paper's (negative: earlier).",
         f"- **Case C with the literal method never reaches S_a** (t1 = n/a in {int((~np.isfinite(p['t1']) & (p['case'] == 'C')).sum())} "
         f"of 4 presets): the PD law of eq. 16 has no integral action, so a constant torque leaves a steady "
         f"error above e1 = 1e-4 ([method §6](method.md)). The paper reports t1 of "
@@ -177,8 +181,9 @@ def page(tabs: dict, long: pd.DataFrame, passive: pd.DataFrame, thr: pd.DataFram
         f"{t_long:g} s horizon {_list(long, long['status'].eq('converged'))} converge "
         f"(not converged: {_list(long, ~long['status'].eq('converged'))}). The earliest convergence of the "
         f"robust profile is at {fmt(rc['t_converged'].min())} s, later than the paper's 50 s: it steers "
-        f"with eta = 0.7 until the PL is at rest within 1e-6 rad and rad/s (the stop rule), and most "
-        f"presets need approach cycles to reach S_b at all (n_approach below).", "",
+        f"with eta = 0.7 until the PL is at rest within 1e-6 rad and rad/s (the stop rule), and "
+        f"{int((long['n_approach'] > 0).sum())} of the 12 runs need approach cycles to reach S_b at all "
+        f"(n_approach in the {t_long:g} s table below).", "",
     ]
     lines += [
         "## Case C with the torque on the passive joint", "",

@@ -36,7 +36,7 @@ def _figure(cmp: pd.DataFrame):
     n = cmp["n"].to_numpy()
     k = np.round(cmp["success_rate"].to_numpy() * n).astype(int)
     lo, hi = wilson_interval(k, n)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4.0), layout="constrained")
     x = np.arange(len(cmp))
     ax.bar(x, cmp["success_rate"], color=["0.6", "C1", "C0"][: len(cmp)])
     ax.errorbar(x, cmp["success_rate"], yerr=np.clip(np.vstack([cmp["success_rate"] - lo, hi - cmp["success_rate"]]), 0, None),
@@ -59,10 +59,19 @@ def _figure(cmp: pd.DataFrame):
     bx.set_title("speed and effort", fontsize=10)
     h1, l1 = bx.get_legend_handles_labels()
     h2, l2 = bx2.get_legend_handles_labels()
-    bx.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left")
+    bx.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
     bx.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
     return fig
+
+
+def _mostly_timeout(cmp: pd.DataFrame) -> bool:
+    """Whether, for every setting, timeout is the most frequent failure status."""
+    for text in cmp["statuses"]:
+        counts = {k: int(v) for k, v in (x.rsplit(" ", 1) for x in text.split(", "))}
+        fails = {k: v for k, v in counts.items() if k != "converged"}
+        if fails and max(fails, key=fails.get) != "timeout":
+            return False
+    return True
 
 
 def main(argv=None) -> dict:
@@ -118,7 +127,15 @@ def main(argv=None) -> dict:
         f"|tau| {fmt(paper['max_abs_tau'])} -> {fmt(tuned['max_abs_tau'])} N m (grid best "
         f"{fmt(grid_best['max_abs_tau'])}).",
         f"- Statuses: " + "; ".join(f"{g}: {st}" for g, st in zip(cmp["gains"], cmp["statuses"])) + ".", "",
-        "One seed, one case: no general claim. The loss does not see the PL state that stage 1 leaves, "
+        ("The tuned gains beat the grid's best point on these conditions." if tuned["success_rate"] > grid_best["success_rate"]
+         else f"The surrogate's optimum is not the real controller's best here: the grid's best point (chosen on the "
+              f"training conditions with the real rollout) converges on "
+              f"{int(round(grid_best['success_rate'] * grid_best['n']))} held-out conditions, the tuned gains on "
+              f"{int(round(tuned['success_rate'] * tuned['n']))}, with {fmt(grid_best['max_abs_tau'] / max(tuned['max_abs_tau'], 1e-12))} "
+              f"times the tuned gains' peak torque.") + " "
+        + ("Under every setting most failures are runs still steering at the horizon (timeout): with the stop "
+           "rule steering goes on until the PL is at rest within 1e-6 rad and rad/s. " if _mostly_timeout(cmp) else "")
+        + "One seed, one case: no general claim. The loss does not see the PL state that stage 1 leaves, "
         "which decides whether S_b is ever entered (`not_switched`); the robust profile's approach cycles "
         "(not used here) address that failure directly ([Monte Carlo](monte_carlo.md)).", "",
         "![comparison](tuning/comparison.png)", "",

@@ -1,0 +1,169 @@
+"""The study scripts of analysis/ in their --quick mode (so they cannot rot), and the README
+against what the code generates (the option table) and what the repository holds (its links)."""
+
+import re
+import sys
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pandas as pd
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # analysis/ is a top-level folder of the repository, not installed
+    sys.path.insert(0, str(ROOT))
+
+STATUSES = {"converged", "not_switched", "steering_failed", "timeout", "diverged"}
+
+
+def _image(path: Path):
+    assert path.stat().st_size > 5_000, path
+    img = mpimg.imread(path)
+    assert img.shape[0] > 200 and img.shape[1] > 200
+    assert np.unique(img.reshape(-1, img.shape[-1]), axis=0).shape[0] > 20  # not blank
+
+
+def _page(path: Path) -> str:
+    text = path.read_text()
+    assert re.search(r"^\|.*\|\n\|[-:| ]+\|$", text, re.M), "no Markdown table"
+    assert "Quick mode" in text  # the page says its numbers mean nothing
+    for link in re.findall(r"\]\(([^)#]+)", text):  # relative links resolve next to the page
+        if not link.startswith("http") and not link.startswith("../"):
+            assert (path.parent / link).exists(), link
+    return text
+
+
+@pytest.mark.slow
+def test_paper_cases_quick(tmp_path):
+    from analysis import paper_cases
+
+    res = paper_cases.main(["--quick", "--out", str(tmp_path)])
+    text = _page(tmp_path / "paper_cases.md")
+    assert "## What differs from the paper" in text and "| preset" in text
+    for label in ("paper", "robust_all", "robust_active"):
+        t = pd.read_csv(tmp_path / "paper_cases" / f"{label}.csv")
+        assert len(t) == 12 and set(t["status"]) <= STATUSES
+    p = res["tables"]["paper"]
+    ab = p[p["case"].isin(["A", "B"])]
+    assert np.isfinite(ab["t1"]).all()  # stage 1 reaches S_a in every undisturbed case
+    np.testing.assert_allclose(ab["t1"], ab["t1_closed_form"], atol=0.05)
+    assert not np.isfinite(p.loc[p["case"] == "C", "t1"]).any()  # the literal PD law never reaches S_a in C
+    assert (res["thresholds"]["e_paper_t1"] > 1e-5).all()
+    for name in ("t1.png", "passive_torque.png"):
+        _image(tmp_path / "paper_cases" / name)
+
+
+def test_monte_carlo_quick(tmp_path):
+    from analysis import monte_carlo
+
+    res = monte_carlo.main(["--quick", "--out", str(tmp_path)])
+    text = _page(tmp_path / "monte_carlo.md")
+    assert "## Against the target" in text and "## Failures and why" in text
+    for name in monte_carlo.STUDIES:
+        lv = pd.read_csv(tmp_path / name / "success_by_level.csv")
+        assert list(lv["rows"]) == [10] * 4  # 10 draws per disturbance level
+        assert ((lv["rate"] >= 0) & (lv["rate"] <= 1)).all()
+        assert (lv["95 % CI lo"] <= lv["rate"]).all() and (lv["rate"] <= lv["95 % CI hi"]).all()
+        assert (tmp_path / name / "report.md").read_text().startswith("# Monte Carlo robustness report")
+        _image(tmp_path / name / "success_by_axis.png")
+        assert len(res["frames"][name]) == 40
+    # the two studies draw the same rows
+    a, b = (res["frames"][n] for n in monte_carlo.STUDIES)
+    np.testing.assert_array_equal(a[["q0_1", "qd0_3", "dist", "model_error"]], b[["q0_1", "qd0_3", "dist", "model_error"]])
+    _image(tmp_path / "monte_carlo_levels.png")
+
+
+@pytest.mark.slow
+def test_roa_quick(tmp_path):
+    from analysis import roa
+
+    res = roa.main(["--quick", "--out", str(tmp_path)])
+    text = _page(tmp_path / "roa.md")
+    assert "**Criterion.**" in text and "converged = held" in text
+    pvp = pd.read_csv(tmp_path / "roa" / "pvp.csv")
+    assert len(pvp) == 2 * 73 * 9 and pvp["admissible"].sum() > 0
+    # converged = status converged (in the box to the horizon) within the cycle budget
+    assert (pvp.loc[pvp["converged"], "status"] == "converged").all()
+    assert (pvp.loc[pvp["converged"], "n_cycles"] <= roa.N_CYCLES_MAX).all()
+    s = res["summary"]
+    for c in ("admissible_frac", "converged_frac", "failed_frac", "still_steering_frac", "reached_frac"):
+        assert ((s[c] >= 0) & (s[c] <= 1)).all(), c
+    np.testing.assert_allclose(s["converged_frac"] + s["failed_frac"] + s["still_steering_frac"], 1.0)
+    assert len(res["literal"]) == len(res["robust"]) == 36
+    assert len(res["one_cycle_summary"]) == 4  # 2 eta pairs x period correction off/on
+    for name in ("pvp_circle", "pvp_zoom_cycles", "pvp_zoom_error", "initial_angles_literal",
+                 "initial_angles_robust", "one_cycle"):
+        _image(tmp_path / "roa" / f"{name}.png")
+
+
+@pytest.mark.slow
+def test_tuning_quick(tmp_path):
+    from analysis import tuning
+
+    res = tuning.main(["--quick", "--out", str(tmp_path)])
+    text = _page(tmp_path / "tuning.md")
+    assert "## Comparison table" in text
+    cmp = pd.read_csv(tmp_path / "tuning" / "comparison.csv")
+    assert list(cmp["gains"])[0] == "paper" and list(cmp["gains"])[-1] == "tuned" and len(cmp) == 3
+    assert ((cmp["success_rate"] >= 0) & (cmp["success_rate"] <= 1)).all()
+    assert (cmp["n"] == 4).all()
+    assert "[base]" in (tmp_path / "tuning" / "tuned.toml").read_text()
+    assert np.isfinite(res["result"].final_loss)
+    for name in ("loss.png", "comparison.png"):
+        _image(tmp_path / "tuning" / name)
+
+
+def test_bench_quick(tmp_path):
+    from analysis import bench
+
+    res = bench.main(["--quick", "--repeats", "1", "--out", str(tmp_path)])
+    text = _page(tmp_path / "performance.md")
+    assert "Measured by `python -m analysis.bench`" in text and res["cpu"]["model"] in text
+    t = pd.read_csv(tmp_path / "performance" / "bench.csv")
+    assert {"jax float64", *bench.BASELINES} <= set(t["impl"])
+    assert (t["rate"] > 0).all() and (t["run_s"] > 0).all()
+    assert res["extra"]["numpy baseline model vs pmlum_jax.model (max abs diff)"] < 1e-12
+
+
+@pytest.mark.slow
+def test_bench_peak_memory_subprocess():
+    from analysis import bench
+
+    assert 50 < bench.peak_memory_mb(64) < 4000
+
+
+def test_pmlum_bench_is_no_longer_a_command(capsys):
+    from pmlum_jax.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["bench"])
+    assert e.value.code == 2
+    assert "invalid choice: 'bench'" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- README
+
+
+def test_readme_holds_exactly_the_generated_option_table():
+    from pmlum_jax.params import option_table
+
+    readme = (ROOT / "README.md").read_text()
+    table = option_table()
+    assert table in readme
+    # and no other version of it: the table's header appears once
+    assert readme.count(table.splitlines()[0]) == 1
+
+
+def test_readme_links_stay_inside_the_repository():
+    readme = (ROOT / "README.md").read_text()
+    assert "../shared" not in readme and "METHOD.md" not in readme
+    links = re.findall(r"\]\(([^)#\s]+)", readme)
+    assert links
+    for link in links:
+        assert not link.startswith(("http://", "https://", "/", "..")), link
+        assert (ROOT / link).exists(), link
+    for page in ("docs/method.md", "docs/paper_cases.md", "docs/monte_carlo.md", "docs/roa.md",
+                 "docs/tuning.md", "docs/performance.md"):
+        assert page in links, page
+        assert (ROOT / page).exists(), page
