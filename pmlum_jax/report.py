@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from .simulation import STATUSES  # noqa: E402
+from .stats import wilson_interval as wilson_interval  # noqa: E402
 
 SUCCESS = "converged"
 QUANTILES = (0.1, 0.5, 0.9)
@@ -24,27 +25,6 @@ _METRICS = ("status", "t_converged", "final_endpoint_error")
 
 
 # ----------------------------------------------------------------------------- statistics
-
-
-def wilson_interval(k, n, z: float = 1.96):
-    """Wilson score interval of a binomial proportion ``k / n``.
-
-    **Arguments:** ``k`` successes and ``n`` trials (scalars or arrays, broadcast together),
-    ``z`` the normal quantile (1.96: 95 %). **Returns** ``(lo, hi)`` clipped to [0, 1]; NaN where
-    ``n == 0``. Closed form: ``(p + z^2/2n -/+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``.
-    """
-    k, n = np.broadcast_arrays(np.asarray(k, float), np.asarray(n, float))
-    ok = n > 0
-    nn = np.where(ok, n, 1.0)
-    p = k / nn
-    denom = 1 + z**2 / nn
-    centre = (p + z**2 / (2 * nn)) / denom
-    half = z * np.sqrt(np.maximum(p * (1 - p) / nn + z**2 / (4 * nn**2), 0.0)) / denom
-    lo = np.where(ok, np.clip(centre - half, 0.0, 1.0), np.nan)
-    hi = np.where(ok, np.clip(centre + half, 0.0, 1.0), np.nan)
-    if lo.ndim == 0:
-        return float(lo), float(hi)
-    return lo, hi
 
 
 def _success(df: pd.DataFrame) -> np.ndarray:

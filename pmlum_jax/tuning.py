@@ -68,13 +68,21 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 
 from . import controllers as C
 from .cases import disturbance_vector, paper_case
+from .draws import row_draws
 from .integrator import rk4_step
-from .model import Arm, coefficients, mass_bias_array, pvp_params, solve_spd
-from .report import wilson_interval
-from .simulation import STATUSES, control_params, make_scenario, n_steps_for, rollout_batch
+from .model import Arm, coefficients, mass_bias_array, pvp_params, scale_arm, solve_spd
+from .simulation import (
+    STATUSES,
+    control_params,
+    make_scenario,
+    n_steps_for,
+    rollout_batch,
+)
+from .stats import outcome_summary
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,8 +299,9 @@ class Sampling:
     q0_std: std of the initial angles around the case's q0 [rad] (every joint). pl_vel:
     PL initial velocity added uniformly in [-pl_vel, pl_vel] [rad/s]. dist_max: disturbance
     level uniform in [0, dist_max] on ``dist_joints`` (None: the case's level, 0 for A and B).
-    model_error: plant m, J (together) and l scaled by independent factors in
-    [1 - model_error, 1 + model_error] per link (L is kept: the target is a kinematic one).
+    model_error: every plant parameter (m, L, l, J of every link) scaled by ``1 + e`` with
+    ``e`` uniform in [-model_error, model_error] per condition: the meaning of a sweep's
+    ``model_error`` axis; the controller keeps the nominal model.
     pl_speed: |v0| range of the stage-2 PL starts [rad/s]; pl_frac: range of the fraction of
     the edge-to-target distance the PL start lies from q2d (capped at 1 - sb_margin).
     """
@@ -306,34 +315,36 @@ class Sampling:
     pl_frac: tuple = (0.1, 1.0)
 
 
-def draw_conditions(case: dict, n: int, rng: np.random.Generator, s: Sampling,
-                    sb_margin: float) -> Conditions:
-    """``n`` conditions drawn around a :func:`paper_case` dict (NumPy sampling, seeded)."""
+def draw_conditions(case: dict, n: int, seed: int, stream: int, s: Sampling, sb_margin: float) -> Conditions:
+    """``n`` conditions drawn around a :func:`paper_case` dict.
+
+    Condition ``i`` comes from :func:`pmlum_jax.draws.row_draws` with the key
+    ``fold_in(PRNGKey(seed), stream)`` (stream 0: training, 1: held out), so it is replayable.
+    """
     arm, q_d = case["arm"], np.asarray(case["q_d"])
     q0c, qd0c = np.asarray(case["q0"]), np.asarray(case["qd0"])
     nj = len(q0c)
     if s.model_error < 0 or s.model_error >= 1:
         raise ValueError(f"'model_error' must be in [0, 1), got {s.model_error}")
-    q0 = q0c + rng.normal(0.0, s.q0_std, (n, nj))
-    qd0 = np.tile(qd0c, (n, 1))
-    qd0[:, -1] += rng.uniform(-s.pl_vel, s.pl_vel, n)
-    eps = s.model_error
-    f_m = 1 + rng.uniform(-eps, eps, (n, nj))
-    f_l = 1 + rng.uniform(-eps, eps, (n, nj))
-    m0, L0, l0, J0 = (np.asarray(a) for a in arm)
-    plant = Arm(m0 * f_m, np.tile(L0, (n, 1)), np.minimum(l0 * f_l, L0), J0 * f_m)
     level = float(np.max(np.abs(case["dist"]))) if s.dist_max is None else float(s.dist_max)
-    shape = disturbance_vector(nj, 1.0, s.dist_joints)
-    dist = rng.uniform(0.0, level, (n, 1)) * shape
-    # PL starts inside S_b (eq. 45) with the margin: between q2d and the entry edge, moving to q2d
-    q2d = float(C.wrap(q_d[-1]))
-    edge = np.pi / 2 if q2d >= 0 else -np.pi / 2
     lo, hi = s.pl_frac[0], min(s.pl_frac[1], 1 - sb_margin)
     if not 0 < lo < hi:
         raise ValueError(f"'pl_frac' range ({lo}, {hi}) is empty with sb_margin={sb_margin}")
-    frac = rng.uniform(lo, hi, n) * (1 - 1e-9)
+    uniform = [(-s.pl_vel, s.pl_vel), (-s.model_error, s.model_error), (0.0, level), (lo, hi), s.pl_speed]
+    specs = [("normal", -np.inf, np.inf, 0.0, s.q0_std)] * nj + [("uniform", a, b, 0.0, 1.0) for a, b in uniform]
+    x = row_draws(jax.random.fold_in(jax.random.PRNGKey(seed), stream), np.arange(n), specs)
+    q0 = q0c + x[:, :nj]
+    qd0 = np.tile(qd0c, (n, 1))
+    qd0[:, -1] += x[:, nj]
+    e = (1 + x[:, nj + 1])[:, None]
+    plant = scale_arm(Arm(*(np.tile(np.asarray(a), (n, 1)) for a in arm)), e, e, e, e)
+    dist = x[:, nj + 2:nj + 3] * disturbance_vector(nj, 1.0, s.dist_joints)
+    # PL starts inside S_b (eq. 45) with the margin: between q2d and the entry edge, moving to q2d
+    q2d = float(C.wrap(q_d[-1]))
+    edge = np.pi / 2 if q2d >= 0 else -np.pi / 2
+    frac = x[:, nj + 3] * (1 - 1e-9)
     pl_q = q2d + frac * (edge - q2d)
-    pl_v = np.sign(q2d - pl_q) * rng.uniform(*s.pl_speed, n)
+    pl_v = np.sign(q2d - pl_q) * x[:, nj + 4]
     if not np.all(np.asarray(C.s_b(jnp.asarray(pl_q), jnp.asarray(pl_v), q2d, sb_margin))):
         raise ValueError("sampled PL starts are not all in S_b; check 'pl_speed' and 'pl_frac'")
     f = jnp.asarray
@@ -476,7 +487,7 @@ def tune(preset="AAP1", case="A", *, iters=150, batch=16, seed=0, shared=True, t
         raise ValueError(f"'iters' and 'batch' must be >= 1, got {iters}, {batch}")
     c, prob = setup(preset, case, sb_margin=sb_margin, link_m_feedback=link_m_feedback, eta=eta)
     m = len(c["q0"]) - 1
-    cond = draw_conditions(c, batch, np.random.default_rng([seed, 0]), sampling, sb_margin)
+    cond = draw_conditions(c, batch, seed, 0, sampling, sb_margin)
     P0, D0 = (c["P"], c["D"]) if init is None else init
     raw = init_raw(P0, D0, m, shared=shared, eta=eta if tune_eta else None)
     initial = _to_python(constrain(raw, m))
@@ -548,20 +559,17 @@ def evaluate(c, cond, settings, opts, t_final, dt) -> list[dict]:
 
 
 def summarise(met: dict) -> dict:
-    """Success rate and the metrics of the comparison table for one setting."""
-    st = met["status"]
-    ok = st == 0
-    tc = met["t_converged"][ok]
-    t1 = met["t1"][np.isfinite(met["t1"])]
-    counts = {name: int(np.sum(st == i)) for i, name in enumerate(STATUSES)}
-    lo, hi = wilson_interval(int(ok.sum()), int(st.size))
-    return dict(n=int(st.size), success_rate=float(ok.mean()), success_95ci=f"[{lo:.2f}, {hi:.2f}]",
-                t_converged_median=float(np.median(tc)) if tc.size else math.nan,
-                t_converged_p95=float(np.percentile(tc, 95)) if tc.size else math.nan,
-                t1_median=float(np.median(t1)) if t1.size else math.nan,
-                t1_reached=float(np.isfinite(met["t1"]).mean()),
-                endpoint_error_median=float(np.median(met["final_endpoint_error"])),
-                max_abs_tau=float(np.max(met["max_abs_tau"])),
+    """Success rate and the metrics of the comparison table for one setting
+    (:func:`pmlum_jax.stats.outcome_summary` of the rollout's metrics)."""
+    df = pd.DataFrame({k: np.asarray(met[k]) for k in ("t1", "t_converged", "final_endpoint_error", "max_abs_tau")})
+    df["status"] = np.asarray(STATUSES)[np.asarray(met["status"])]
+    o = outcome_summary(df)
+    counts = {s: o[f"status_{s}"] for s in STATUSES}
+    lo, hi = o["success_95ci"]
+    return dict(n=o["n"], success_rate=o["success_rate"], success_95ci=f"[{lo:.2f}, {hi:.2f}]",
+                t_converged_median=o["t_converged_p50"], t_converged_p95=o["t_converged_p95"],
+                t1_median=o["t1_median"], t1_reached=o["t1_reached"],
+                endpoint_error_median=o["final_endpoint_error_p50"], max_abs_tau=o["max_abs_tau"],
                 statuses=", ".join(f"{k} {v}" for k, v in counts.items() if v))
 
 
@@ -610,10 +618,10 @@ def compare(res: TuneResult, *, n_eval=64, t_final=300.0, dt=0.01, grid_n=4, eva
     c, _ = setup(res.preset, res.case)
     opts = res.options
     m = len(c["q0"]) - 1
-    train = draw_conditions(c, opts["batch"], np.random.default_rng([res.seed, 0]), res.sampling,
+    train = draw_conditions(c, opts["batch"], res.seed, 0, res.sampling,
                             opts["sb_margin"])
     seed_eval = res.seed if eval_seed is None else eval_seed
-    held = draw_conditions(c, n_eval, np.random.default_rng([seed_eval, 1]), res.sampling, opts["sb_margin"])
+    held = draw_conditions(c, n_eval, seed_eval, 1, res.sampling, opts["sb_margin"])
     Pg, Dg, grid_rows = grid_search(c, train, opts, n=grid_n, t_final=t_final, dt=dt)
     eta_t = (res.params["eta1"], res.params["eta2"]) if res.tune_eta else opts["eta"]
     settings = [("paper", np.full(m, c["P"]), np.full(m, c["D"]), opts["eta"]),
@@ -644,8 +652,8 @@ def comparison_markdown(res: TuneResult) -> str:
            f"(`rollout_batch`, dt = {a['dt']} s, {a['t_final']} s) with sb_margin = {o['sb_margin']} "
            f"and link_m_feedback = {o['link_m_feedback']}, e1 = e2 = 1e-4, tol 1e-3. Conditions: "
            f"q0 = paper q0 + N(0, {s.q0_std}^2) rad, PL velocity + U(-{s.pl_vel}, {s.pl_vel}) rad/s, "
-           f"disturbance {dist} on {s.dist_joints} joints, plant m, J, l scaled by U(1 -/+ "
-           f"{s.model_error}) per link. t_converged median / p95 are over the converged rows only; "
+           f"disturbance {dist} on {s.dist_joints} joints, every plant parameter scaled by 1 + "
+           f"U(-{s.model_error}, {s.model_error}) (one draw per condition). t_converged median / p95 are over the converged rows only; "
            f"t1 median over the rows that reached S_a (fraction in t1_reached); max_abs_tau is the "
            f"largest over all rows; only_this / only_paper count the held-out conditions that this "
            f"setting / the paper's gains bring to convergence and the other does not (mcnemar_p: exact "

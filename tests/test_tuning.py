@@ -11,14 +11,14 @@ from pmlum_jax.sweep import read_params
 
 
 # small but complete: model error, a disturbance on every joint, per-joint gains and eta
-CFG = T.LossConfig(horizon=2.0, dt=0.05, K=2, n_sub=8, w_tau=1.0, w_pl=10.0)
+CFG = T.LossConfig(horizon=2.0, dt=0.05, K=2, n_sub=16, w_tau=1.0, w_pl=10.0)  # 8 substeps diverge on a 0.74 s cycle
 SAMPLING = T.Sampling(q0_std=0.1, pl_vel=0.01, dist_max=0.002, model_error=0.05)
 
 
 @pytest.fixture(scope="module")
 def problem():
     c, prob = T.setup("AAP1", "A")
-    cond = T.draw_conditions(c, 2, np.random.default_rng([3, 0]), SAMPLING, 0.3)
+    cond = T.draw_conditions(c, 2, 3, 0, SAMPLING, 0.3)
     return c, prob, cond
 
 

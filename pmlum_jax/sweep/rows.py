@@ -12,11 +12,11 @@ import itertools
 from typing import TYPE_CHECKING
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
 from ..cases import PAPER, disturbance_vector, paper_case
+from ..draws import row_draws
 from ..errors import UserError
 from ..ik import solve_ik
 from ..model import Arm, scale_arm
@@ -65,28 +65,12 @@ def build_rows(d: SweepDefinition) -> pd.DataFrame:
         frame[name] = col if name in CATEGORICAL else col.astype(float)
     random_axes = [k for k, v in d.axes.items() if v.kind != "grid"]
     if random_axes:
-        draws = np.asarray(_draw(d.seed, n_rows, tuple(
-            (v.kind, v.low, v.high, v.mean, v.std) for v in d.axes.values() if v.kind != "grid")))
+        draws = row_draws(jax.random.PRNGKey(d.seed), np.arange(n_rows),
+                          [(v.kind, v.low, v.high, v.mean, v.std) for v in d.axes.values() if v.kind != "grid"])
         for j, name in enumerate(random_axes):
             frame[name] = draws[:, j]
     frame["seed"] = np.full(n_rows, d.seed)
     return pd.DataFrame(frame)
-
-
-def _draw(seed: int, n_rows: int, specs: tuple) -> jnp.ndarray:
-    def one(row):
-        key = jax.random.fold_in(jax.random.PRNGKey(seed), row)
-        vals = []
-        for j, (kind, low, high, mean, std) in enumerate(specs):
-            k = jax.random.fold_in(key, j)
-            if kind == "uniform":
-                vals.append(jax.random.uniform(k, (), minval=low, maxval=high))
-            else:
-                lo, hi = (low - mean) / std, (high - mean) / std
-                vals.append(mean + std * jax.random.truncated_normal(k, lo, hi))
-        return jnp.stack(vals)
-
-    return jax.vmap(one)(jnp.arange(n_rows))
 
 
 def base_keys(d: SweepDefinition) -> list[tuple[str, str]]:

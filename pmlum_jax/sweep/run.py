@@ -23,6 +23,7 @@ import pandas as pd
 from .. import __version__
 from ..errors import UserError
 from ..simulation import STATUSES, rollout_batch
+from ..stats import outcome_summary
 from .definition import SweepDefinition, load_definition
 from .rows import groups, plan_chunks, rows_scenario
 
@@ -196,14 +197,13 @@ def rerun_row(definition, row: int) -> dict:
 
 
 def summarize(df: pd.DataFrame) -> pd.DataFrame:
-    """Success rate, quantiles of t_converged and final endpoint error, counts per status."""
-    conv = df["status"] == "converged"
-    t = df.loc[conv, "t_converged"]
-    e = df["final_endpoint_error"]
-    rows = [("rows", len(df)), ("success rate", conv.mean() if len(df) else np.nan)]
-    rows += [(f"t_converged p{q}", t.quantile(q / 100) if len(t) else np.nan) for q in (10, 50, 90)]
-    rows += [(f"final_endpoint_error p{q}", e.quantile(q / 100)) for q in (10, 50, 90)]
-    rows += [(f"status {s}", int((df["status"] == s).sum())) for s in STATUSES]
+    """The sweep's summary table (from :func:`pmlum_jax.stats.outcome_summary`): success
+    rate, quantiles of t_converged and final endpoint error, counts per status."""
+    o = outcome_summary(df)
+    rows = [("rows", o["n"]), ("success rate", o["success_rate"])]
+    rows += [(f"t_converged p{p}", o[f"t_converged_p{p}"]) for p in (10, 50, 90)]
+    rows += [(f"final_endpoint_error p{p}", o[f"final_endpoint_error_p{p}"]) for p in (10, 50, 90)]
+    rows += [(f"status {s}", o[f"status_{s}"]) for s in STATUSES]
     return pd.DataFrame(rows, columns=["quantity", "value"])
 
 
