@@ -131,6 +131,7 @@ def jax_scenario(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, dtype=None
     the paper profile with :data:`HYBRID_OPTIONS` unless ``ctrl`` overrides them."""
     import jax
     import jax.numpy as jnp
+
     import pmlum_jax as pj
 
     q0, qd0 = np.asarray(q0, float), np.asarray(qd0, float)
@@ -671,7 +672,7 @@ def measure(batch: int = 4096, n_steps: int = 1000, repeats: int = 5, *, trig="l
             t = time.perf_counter()
             fn(q0[:2], qd0[:2], n_steps=2, trig=trig)  # compile
             jit_s = time.perf_counter() - t
-            run_s = _time(lambda: fn(q0, qd0, n_steps=n_steps, trig=trig), repeats)
+            run_s = _time(lambda fn=fn: fn(q0, qd0, n_steps=n_steps, trig=trig), repeats)
             out[name] = dict(run_s=run_s, rate=batch * n_steps / run_s, jit_s=jit_s, n_steps=n_steps)
     return out
 
