@@ -22,8 +22,11 @@ RESULTS = ROOT / "results"  # sweep folders of the full runs (git-ignored; a re-
 def parser(doc: str) -> argparse.ArgumentParser:
     """The command line every study takes: ``--quick`` and ``--out``."""
     p = argparse.ArgumentParser(description=doc.strip().splitlines()[0])
-    p.add_argument("--quick", action="store_true",
-                   help="small grid, few rows, short horizon: a smoke test of seconds (numbers mean nothing)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="small grid, few rows, short horizon: a smoke test of seconds (numbers mean nothing)",
+    )
     p.add_argument("--out", help="folder for the page, tables and figures (default: docs/ of the repository)")
     return p
 
@@ -62,15 +65,24 @@ def cpu() -> dict:
 
     from pmlum_jax import host_settings
 
-    return dict(model=model, cores=os.cpu_count(), isa=" ".join(have) or "unknown",
-                system=f"{platform.system()} {platform.release()}", python=platform.python_version(),
-                jax=jax.__version__, devices=len(jax.devices()), host_settings=host_settings())
+    return dict(
+        model=model,
+        cores=os.cpu_count(),
+        isa=" ".join(have) or "unknown",
+        system=f"{platform.system()} {platform.release()}",
+        python=platform.python_version(),
+        jax=jax.__version__,
+        devices=len(jax.devices()),
+        host_settings=host_settings(),
+    )
 
 
 def machine_line(c: dict | None = None) -> str:
     c = c or cpu()
-    return (f"{c['model']}, {c['cores']} cores (ISA flags: {c['isa']}), {c['devices']} XLA host device(s), "
-            f"JAX {c['jax']}, Python {c['python']}")
+    return (
+        f"{c['model']}, {c['cores']} cores (ISA flags: {c['isa']}), {c['devices']} XLA host device(s), "
+        f"JAX {c['jax']}, Python {c['python']}"
+    )
 
 
 def md(df: pd.DataFrame, floatfmt=".3g") -> str:
@@ -102,10 +114,14 @@ class Timer:
 
 
 def footer(script: str, quick: bool, seconds: float) -> list[str]:
-    return ["", "---", "",
-            f"Written by `python -m analysis.{script}{' --quick' if quick else ''}` in {seconds:.0f} s on "
-            f"{machine_line()}." + (" **Quick mode: a smoke test; the numbers mean nothing.**" if quick else ""),
-            ""]
+    return [
+        "",
+        "---",
+        "",
+        f"Written by `python -m analysis.{script}{' --quick' if quick else ''}` in {seconds:.0f} s on "
+        f"{machine_line()}." + (" **Quick mode: a smoke test; the numbers mean nothing.**" if quick else ""),
+        "",
+    ]
 
 
 def save(fig, path: Path, dpi=110):

@@ -73,18 +73,29 @@ _INV_FOUR_PI = 1 / (4 * math.pi)
 
 # pmlum_jax.trig's constants (Cody-Waite pi/2 in three parts, fdlibm kernel polynomials).
 _TWO_OVER_PI = 6.36619772367581382433e-01
-_PIO2_1, _PIO2_2, _PIO2_3 = 1.57079632673412561417e+00, 6.07710050630396597660e-11, 2.02226624871116645580e-21
-_S1, _S2, _S3, _S4, _S5, _S6 = (-1.66666666666666324348e-01, 8.33333333332248946124e-03,
-                                -1.98412698298579493134e-04, 2.75573137070700676789e-06,
-                                -2.50507602534068634195e-08, 1.58969099521155010221e-10)
-_C1, _C2, _C3, _C4, _C5, _C6 = (4.16666666666666019037e-02, -1.38888888888741095749e-03,
-                                2.48015872894767294178e-05, -2.75573143513906633035e-07,
-                                2.08757232129817482790e-09, -1.13596475577881948265e-11)
+_PIO2_1, _PIO2_2, _PIO2_3 = 1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624871116645580e-21
+_S1, _S2, _S3, _S4, _S5, _S6 = (
+    -1.66666666666666324348e-01,
+    8.33333333332248946124e-03,
+    -1.98412698298579493134e-04,
+    2.75573137070700676789e-06,
+    -2.50507602534068634195e-08,
+    1.58969099521155010221e-10,
+)
+_C1, _C2, _C3, _C4, _C5, _C6 = (
+    4.16666666666666019037e-02,
+    -1.38888888888741095749e-03,
+    2.48015872894767294178e-05,
+    -2.75573143513906633035e-07,
+    2.08757232129817482790e-09,
+    -1.13596475577881948265e-11,
+)
 
 
 # ---------------------------------------------------------------------------------------------
 # Model constants
 # ---------------------------------------------------------------------------------------------
+
 
 def aap1_constants():
     """``(c00, c11, c22, c01, c02, c12, N)`` of AAP1 as Python floats.
@@ -135,8 +146,9 @@ def jax_scenario(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, dtype=None
     import pmlum_jax as pj
 
     q0, qd0 = np.asarray(q0, float), np.asarray(qd0, float)
-    base = pj.make_scenario(pj.preset("AAP1"), q0[0], q_d, qd0=qd0[0], P=P, D=D, dt=dt,
-                            dtype=dtype, **{**HYBRID_OPTIONS, **ctrl})
+    base = pj.make_scenario(
+        pj.preset("AAP1"), q0[0], q_d, qd0=qd0[0], P=P, D=D, dt=dt, dtype=dtype, **{**HYBRID_OPTIONS, **ctrl}
+    )
     scn = jax.tree.map(lambda x: jnp.broadcast_to(x, (q0.shape[0],) + x.shape) + 0, base)
     return scn._replace(q0=jnp.asarray(q0, scn.q0.dtype), qd0=jnp.asarray(qd0, scn.qd0.dtype))
 
@@ -157,6 +169,7 @@ def _inputs(q0, qd0, q_d):
 # ---------------------------------------------------------------------------------------------
 # 1. NumPy over the batch, closed form unrolled into (B,) vectors, stage 1
 # ---------------------------------------------------------------------------------------------
+
 
 def _np_sincos_engine(x):
     """:func:`pmlum_jax.trig.sincos` in NumPy (the same operations)."""
@@ -226,8 +239,7 @@ def _np_pfl(cc, q1, q2, w0, w1, w2, v0, v1, sincos, torques=False):
     return qdd_p, tau0, tau1
 
 
-def numpy_stage1(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=300, *,
-                 trig="libm", return_tau=False):
+def numpy_stage1(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=300, *, trig="libm", return_tau=False):
     """Stage 1 (eq. 16 by collocated PFL, exact model) for a batch, NumPy over the batch.
 
     ``q0``, ``qd0``: shape (B, 3) (``qd0`` broadcasts); ``q_d``: (3,); ``P``, ``D``: one value
@@ -262,12 +274,14 @@ def numpy_stage1(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=30
         c0, c1, c2 = field(*z)
         u = (q0_ + dt * z[3], q1_ + dt * z[4], q2_ + dt * z[5], w0_ + dt * c0, w1_ + dt * c1, w2_ + dt * c2)
         d0, d1, d2 = field(*u)
-        x = [q0_ + h6 * (w0_ + 2 * y[3] + 2 * z[3] + u[3]),
-             q1_ + h6 * (w1_ + 2 * y[4] + 2 * z[4] + u[4]),
-             q2_ + h6 * (w2_ + 2 * y[5] + 2 * z[5] + u[5]),
-             w0_ + h6 * (a0 + 2 * b0 + 2 * c0 + d0),
-             w1_ + h6 * (a1 + 2 * b1 + 2 * c1 + d1),
-             w2_ + h6 * (a2 + 2 * b2 + 2 * c2 + d2)]
+        x = [
+            q0_ + h6 * (w0_ + 2 * y[3] + 2 * z[3] + u[3]),
+            q1_ + h6 * (w1_ + 2 * y[4] + 2 * z[4] + u[4]),
+            q2_ + h6 * (w2_ + 2 * y[5] + 2 * z[5] + u[5]),
+            w0_ + h6 * (a0 + 2 * b0 + 2 * c0 + d0),
+            w1_ + h6 * (a1 + 2 * b1 + 2 * c1 + d1),
+            w2_ + h6 * (a2 + 2 * b2 + 2 * c2 + d2),
+        ]
     q, qd = np.stack(x[:3], 1), np.stack(x[3:], 1)
     return (q, qd, max_tau) if return_tau else (q, qd)
 
@@ -298,6 +312,7 @@ def _build(trig: str):
     nj = numba.njit(fastmath=False, error_model="numpy")
 
     if trig == "engine":
+
         @nj
         def sincos(x):
             k = np.rint(x * _TWO_OVER_PI)  # jnp.round: half to even
@@ -314,6 +329,7 @@ def _build(trig: str):
             cos = -c if (quad == 1 or quad == 2) else c
             return sin, cos
     else:
+
         @nj
         def sincos(x):
             return math.sin(x), math.cos(x)
@@ -343,7 +359,8 @@ def _build(trig: str):
     def torques(c00, c11, c22, c01, c02, c12, q1, q2, w0, w1, w2, v0, v1):
         """``(qdd_p, tau0, tau1)`` of collocated PFL: all of M and H (model.mass_bias_terms)."""
         qdd_p, s1, k1, sp2, cp2, Ma01, Ma02, Ma12, T0, T1, T2, Ha2 = passive_row(
-            c01, c02, c12, c22, q1, q2, w0, w1, w2, v0, v1)
+            c01, c02, c12, c22, q1, q2, w0, w1, w2, v0, v1
+        )
         Ha0 = c01 * (-s1) * T1 + c02 * (-sp2) * T2
         Ha1 = c01 * s1 * T0 + c12 * (s1 * cp2 - k1 * sp2) * T2
         R01 = Ma01 + Ma02
@@ -458,9 +475,41 @@ def _build(trig: str):
         return b
 
     @numba.njit(parallel=True, fastmath=False, error_model="numpy")
-    def hybrid(q0, qd0, qa0, qa1, q2d, P0, P1, D0, D1, dt, n_steps, c00, c11, c22, c01, c02, c12, N,
-               eta1, eta2, e1, e2, tol_q, tol_v, stop_q, stop_v, margin, A_max, lmf,
-               out_q, out_qd, out_f, out_i):
+    def hybrid(
+        q0,
+        qd0,
+        qa0,
+        qa1,
+        q2d,
+        P0,
+        P1,
+        D0,
+        D1,
+        dt,
+        n_steps,
+        c00,
+        c11,
+        c22,
+        c01,
+        c02,
+        c12,
+        N,
+        eta1,
+        eta2,
+        e1,
+        e2,
+        tol_q,
+        tol_v,
+        stop_q,
+        stop_v,
+        margin,
+        A_max,
+        lmf,
+        out_q,
+        out_qd,
+        out_f,
+        out_i,
+    ):
         h2 = dt / 2
         h6 = dt * _SIXTH
         tq2 = tol_q / 2
@@ -484,14 +533,26 @@ def _build(trig: str):
                 t = k * dt
                 # -- simulation._state_events on the state at t
                 if not bad:
-                    bad = not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
-                               and abs(w0) < QD_DIVERGED and abs(w1) < QD_DIVERGED and abs(w2) < QD_DIVERGED)
-                sa = (abs(x0 - qa0) <= e1 and abs(x1 - qa1) <= e1 and abs(w0) <= e2 and abs(w1) <= e2)
+                    bad = not (
+                        math.isfinite(x0)
+                        and math.isfinite(x1)
+                        and math.isfinite(x2)
+                        and abs(w0) < QD_DIVERGED
+                        and abs(w1) < QD_DIVERGED
+                        and abs(w2) < QD_DIVERGED
+                    )
+                sa = abs(x0 - qa0) <= e1 and abs(x1 - qa1) <= e1 and abs(w0) <= e2 and abs(w1) <= e2
                 if t1 != t1 and sa and not bad:
                     t1 = t
-                inside = (abs(wrap(x0 - qa0)) <= tol_q and abs(wrap(x1 - qa1)) <= tol_q
-                          and abs(wrap(x2 - q2d)) <= tol_q and abs(w0) <= tol_v and abs(w1) <= tol_v
-                          and abs(w2) <= tol_v and not bad)
+                inside = (
+                    abs(wrap(x0 - qa0)) <= tol_q
+                    and abs(wrap(x1 - qa1)) <= tol_q
+                    and abs(wrap(x2 - q2d)) <= tol_q
+                    and abs(w0) <= tol_v
+                    and abs(w1) <= tol_v
+                    and abs(w2) <= tol_v
+                    and not bad
+                )
                 if inside:
                     if t_conv != t_conv:
                         t_conv = t
@@ -589,8 +650,7 @@ def numba_stage1(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=30
     return out_q, out_qd
 
 
-def numba_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15000, *, trig="libm",
-                 **ctrl) -> dict:
+def numba_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15000, *, trig="libm", **ctrl) -> dict:
     """The full hybrid closed loop of the ``paper`` profile with :data:`HYBRID_OPTIONS`
     (``ctrl`` overrides, see :func:`hybrid_params`), as :func:`pmlum_jax.simulation.rollout`
     runs it, in Numba (``prange`` over trajectories, scalar code inside).
@@ -613,17 +673,58 @@ def numba_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15
     B = q0.shape[0]
     out_q, out_qd = np.empty_like(q0), np.empty_like(q0)
     out_f, out_i = np.empty((B, 4)), np.empty((B, 3), np.int64)
-    hybrid(q0, qd0, q_d[0], q_d[1], q_d[2], P0, P1, D0, D1, float(dt), int(n_steps),
-           c00, c11, c22, c01, c02, c12, N, p["eta1"], p["eta2"], p["e1"], p["e2"], p["tol_q"], p["tol_v"],
-           p["stop_q"], p["stop_v"], p["sb_margin"], p["A_max"], p["link_m_feedback"],
-           out_q, out_qd, out_f, out_i)
-    return dict(q=out_q, qd=out_qd, t1=out_f[:, 0], t_switch=out_f[:, 1], t_converged=out_f[:, 2],
-                max_abs_tau=out_f[:, 3], n_cycles=out_i[:, 0], mode=out_i[:, 1], status=out_i[:, 2])
+    hybrid(
+        q0,
+        qd0,
+        q_d[0],
+        q_d[1],
+        q_d[2],
+        P0,
+        P1,
+        D0,
+        D1,
+        float(dt),
+        int(n_steps),
+        c00,
+        c11,
+        c22,
+        c01,
+        c02,
+        c12,
+        N,
+        p["eta1"],
+        p["eta2"],
+        p["e1"],
+        p["e2"],
+        p["tol_q"],
+        p["tol_v"],
+        p["stop_q"],
+        p["stop_v"],
+        p["sb_margin"],
+        p["A_max"],
+        p["link_m_feedback"],
+        out_q,
+        out_qd,
+        out_f,
+        out_i,
+    )
+    return dict(
+        q=out_q,
+        qd=out_qd,
+        t1=out_f[:, 0],
+        t_switch=out_f[:, 1],
+        t_converged=out_f[:, 2],
+        max_abs_tau=out_f[:, 3],
+        n_cycles=out_i[:, 0],
+        mode=out_i[:, 1],
+        status=out_i[:, 2],
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # 5. Timing
 # ---------------------------------------------------------------------------------------------
+
 
 def cpu_info() -> dict:
     """CPU model (``lscpu`` 'Model name'), cores, and whether avx2, fma, avx512f are present."""
@@ -651,8 +752,9 @@ def _time(fn, repeats):
     return float(np.median(runs))
 
 
-def measure(batch: int = 4096, n_steps: int = 1000, repeats: int = 5, *, trig="libm",
-            numpy_steps: int | None = None) -> dict:
+def measure(
+    batch: int = 4096, n_steps: int = 1000, repeats: int = 5, *, trig="libm", numpy_steps: int | None = None
+) -> dict:
     """Trajectory-steps per second of the baselines (median of ``repeats``; JIT time apart).
 
     The bench's start states (:func:`start_states`), AAP1, dt = 10 ms, float64.

@@ -50,8 +50,9 @@ P_GAIN, D_GAIN = 1.01, 1.775  # the paper's AAP1 case A gains
 
 def _scenarios(batch: int, dtype):
     rng = np.random.default_rng(0)
-    base = make_scenario(preset("AAP1"), Q0, QD, P=P_GAIN, D=D_GAIN, sb_margin=0.3, link_m_feedback=True,
-                         dt=DT, dtype=dtype)
+    base = make_scenario(
+        preset("AAP1"), Q0, QD, P=P_GAIN, D=D_GAIN, sb_margin=0.3, link_m_feedback=True, dt=DT, dtype=dtype
+    )
     scn = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) + 0, base)
     return scn._replace(q0=scn.q0 + jnp.asarray(rng.normal(0, 0.2, (batch, 3)), scn.q0.dtype))
 
@@ -83,7 +84,7 @@ def coefficients(arm) -> np.ndarray:
     for i < j (docs/method.md §1); checked against :func:`pmlum_jax.model.mass_and_bias`."""
     m, L, l, J = (np.asarray(a, float) for a in arm)
     n = len(m)
-    outer = np.array([m[i + 1:].sum() for i in range(n)])
+    outer = np.array([m[i + 1 :].sum() for i in range(n)])
     w = m * l + L * outer
     c = np.empty((n, n))
     for i in range(n):
@@ -194,10 +195,15 @@ def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> 
 
 
 def sweep_definition(rows: int, t_final: float, chunk_size: int = 2048) -> dict:
-    return {"name": "bench", "seed": 0, "preset": "AAP1", "case": "A",
-            "base": {"sb_margin": 0.3, "link_m_feedback": True},
-            "run": {"dt": DT, "t_final": t_final, "chunk_size": chunk_size, "samples": rows},
-            "axes": {"q0_3": {"uniform": [0.5, 1.1]}, "qd0_3": {"uniform": [-0.05, 0.05]}}}
+    return {
+        "name": "bench",
+        "seed": 0,
+        "preset": "AAP1",
+        "case": "A",
+        "base": {"sb_margin": 0.3, "link_m_feedback": True},
+        "run": {"dt": DT, "t_final": t_final, "chunk_size": chunk_size, "samples": rows},
+        "axes": {"q0_3": {"uniform": [0.5, 1.1]}, "qd0_3": {"uniform": [-0.05, 0.05]}},
+    }
 
 
 def peak_memory_mb(rows: int) -> float:
@@ -206,10 +212,12 @@ def peak_memory_mb(rows: int) -> float:
     Read from the child's own ``VmHWM``: ``ru_maxrss`` would carry the parent's peak over
     the fork.
     """
-    code = ("import json, re, pmlum_jax.sweep as s, analysis.bench as b; "
-            f"df = s.run_sweep(b.sweep_definition({rows}, 1.0), progress=False); "
-            "kb = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1)); "
-            "print(json.dumps([len(df), kb]))")
+    code = (
+        "import json, re, pmlum_jax.sweep as s, analysis.bench as b; "
+        f"df = s.run_sweep(b.sweep_definition({rows}, 1.0), progress=False); "
+        "kb = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1)); "
+        "print(json.dumps([len(df), kb]))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     n, kb = json.loads(out.stdout.strip().splitlines()[-1])
     assert n == rows
@@ -221,8 +229,11 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
     single-run and memory measurements: each compilation costs seconds)."""
     steps = 200 if quick else 1500
     rows = []
-    sizes = ((jnp.float64, "float64", (8,)),) if quick else \
-        ((jnp.float64, "float64", (1, 256, 4096)), (jnp.float32, "float32", (1, 256, 4096)))
+    sizes = (
+        ((jnp.float64, "float64", (8,)),)
+        if quick
+        else ((jnp.float64, "float64", (1, 256, 4096)), (jnp.float32, "float32", (1, 256, 4096)))
+    )
     for dtype, name, batches in sizes:
         for batch in batches:
             r = bench_jax(batch, dtype, steps if batch > 1 else 10 * steps, repeats)
@@ -270,19 +281,23 @@ def main(argv=None) -> dict:
     ref = df.set_index("impl")["rate"]
     hs = c["host_settings"]
     lines = [
-        "# Performance", "",
+        "# Performance",
+        "",
         f"Measured by `python -m analysis.bench` on **{c['model']}** ({c['cores']} cores; ISA flags "
         f"{c['isa']}; {c['system']}; {c['devices']} XLA host device(s); JAX {c['jax']}). XLA flags added by "
         f"`import pmlum_jax`: {' '.join(hs.get('xla_flags_added', [])) or 'none'} (docs: `pmlum_jax/host.py`), "
-        "so XLA generates AVX code without FMA whatever the CPU offers, for bitwise-reproducible rows.", "",
+        "so XLA generates AVX code without FMA whatever the CPU offers, for bitwise-reproducible rows.",
+        "",
         "What is measured: the full two-stage AAP1 closed loop (stage 1, switching, steering with sb_margin = 0.3 "
         "and link-m feedback; random initial angles) through `pmlum_jax.rollout_batch`, in trajectory-steps per "
         f"second, compile time apart, median of {a.repeats} runs; against a NumPy RK4 vectorised over the batch "
         "on the same plant and stage-1 PFL controller (without the switching logic and the steering input, so "
         "it does less work per step) and a SciPy `solve_ivp` (RK45, rtol 1e-8) loop per trajectory on the "
         "same stage-1 closed loop, counted in equivalent steps of dt = 10 ms. Medians; these shared machines "
-        "are noisy, read the numbers to about 10 %.", "",
-        md(table), "",
+        "are noisy, read the numbers to about 10 %.",
+        "",
+        md(table),
+        "",
         f"- float64 at batch {big}: **{r[('jax float64', big)]:.3g} trajectory-steps/s**, "
         f"{r[('jax float64', big)] / ref['numpy vectorised RK4']:.3g} x the NumPy baseline and "
         f"{r[('jax float64', big)] / ref['scipy solve_ivp loop']:.3g} x the SciPy loop"
@@ -291,11 +306,12 @@ def main(argv=None) -> dict:
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
     notes = []
     if ("jax float64", 1) in r.index:
-        notes.append(f"At batch 1 the JAX loop runs {r[('jax float64', 1)]:.3g} trajectory-steps/s, "
-                     f"{r[('jax float64', 1)] / ref['numpy vectorised RK4']:.2g} x the vectorised NumPy baseline: "
-                     "a single trajectory pays XLA's per-kernel overhead each step; the batch amortises it.")
-    lines += [""] + notes + ["",
-              f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv)."]
+        notes.append(
+            f"At batch 1 the JAX loop runs {r[('jax float64', 1)]:.3g} trajectory-steps/s, "
+            f"{r[('jax float64', 1)] / ref['numpy vectorised RK4']:.2g} x the vectorised NumPy baseline: "
+            "a single trajectory pays XLA's per-kernel overhead each step; the batch amortises it."
+        )
+    lines += [""] + notes + ["", f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv)."]
     lines += footer("bench", a.quick, clock())
     (out / f"{NAME}.md").write_text("\n".join(lines))
     print("\n".join(lines))

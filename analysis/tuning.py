@@ -39,8 +39,14 @@ def _figure(cmp: pd.DataFrame):
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4.0), layout="constrained")
     x = np.arange(len(cmp))
     ax.bar(x, cmp["success_rate"], color=["0.6", "C1", "C0"][: len(cmp)])
-    ax.errorbar(x, cmp["success_rate"], yerr=np.clip(np.vstack([cmp["success_rate"] - lo, hi - cmp["success_rate"]]), 0, None),
-                fmt="none", ecolor="k", capsize=5)
+    ax.errorbar(
+        x,
+        cmp["success_rate"],
+        yerr=np.clip(np.vstack([cmp["success_rate"] - lo, hi - cmp["success_rate"]]), 0, None),
+        fmt="none",
+        ecolor="k",
+        capsize=5,
+    )
     for xi, (kk, nn) in enumerate(zip(k, n)):
         ax.text(xi, 0.01, f"{kk} / {nn}", ha="center", va="bottom", fontsize=9)
     ax.set_xticks(x, cmp["gains"], fontsize=9)
@@ -96,23 +102,43 @@ def main(argv=None) -> dict:
     gname = [g for g in cmp["gains"] if g.startswith("grid")][0]
     grid_best = by.loc[gname]
     o = res.options
-    show = cmp[["gains", "P", "D", "n", "success_rate", "success_95ci", "t_converged_median", "t_converged_p95",
-                "t1_median", "endpoint_error_median", "max_abs_tau", "only_this", "only_paper", "mcnemar_p",
-                "statuses"]]
+    show = cmp[
+        [
+            "gains",
+            "P",
+            "D",
+            "n",
+            "success_rate",
+            "success_95ci",
+            "t_converged_median",
+            "t_converged_p95",
+            "t1_median",
+            "endpoint_error_median",
+            "max_abs_tau",
+            "only_this",
+            "only_paper",
+            "mcnemar_p",
+            "statuses",
+        ]
+    ]
     lines = [
-        "# Tuning the stage-1 gains (AAP1 case A)", "",
+        "# Tuning the stage-1 gains (AAP1 case A)",
+        "",
         "`pmlum_jax.tuning.tune` minimises a smooth surrogate of the closed loop with optax Adam (stage-1 "
         "settling ITSE + effort + the PL error after 8 steering cycles from ideal PVP starts; the loss, the "
         "smoothing of the discrete events and the sampling of conditions are described in the module's "
         "docstring and `pmlum tune --help`), starting from the paper's gains. `compare` then runs the paper's "
         "gains, the best point of a shared (P, D) grid and the tuned gains on the same held-out conditions "
-        "with the real hybrid controller. This is what `pmlum tune --preset AAP1 --case A` does.", "",
+        "with the real hybrid controller. This is what `pmlum tune --preset AAP1 --case A` does.",
+        "",
         f"Settings: {s['iters']} Adam iterations on {s['batch']} training conditions (seed 0), {s['n_eval']} "
         f"held-out conditions (seed [0, 1]), a {s['grid_n']} x {s['grid_n']} grid, comparison horizon "
         f"{s['t_final']:g} s at dt = {s['dt']:g} s, controller = literal method with sb_margin = {o['sb_margin']} "
         f"and link_m_feedback = {o['link_m_feedback']} (eta = {o['eta']}), success tolerance 1e-3 rad and "
-        f"rad/s held to the horizon. Tuning took {t_tune:.0f} s (compile included), the comparison {t_cmp:.0f} s.", "",
-        "## Result", "",
+        f"rad/s held to the horizon. Tuning took {t_tune:.0f} s (compile included), the comparison {t_cmp:.0f} s.",
+        "",
+        "## Result",
+        "",
         f"- Loss {fmt(res.history[0])} -> {fmt(res.final_loss)}; P {fmt(res.initial['P'][0])} -> "
         f"{fmt(res.params['P'][0])}, D {fmt(res.initial['D'][0])} -> {fmt(res.params['D'][0])}.",
         f"- Converged on the held-out conditions: paper {int(round(paper['success_rate'] * paper['n']))} / "
@@ -126,24 +152,44 @@ def main(argv=None) -> dict:
         f"- Median t1 {fmt(paper['t1_median'])} s (paper) -> {fmt(tuned['t1_median'])} s (tuned); largest "
         f"|tau| {fmt(paper['max_abs_tau'])} -> {fmt(tuned['max_abs_tau'])} N m (grid best "
         f"{fmt(grid_best['max_abs_tau'])}).",
-        f"- Statuses: " + "; ".join(f"{g}: {st}" for g, st in zip(cmp["gains"], cmp["statuses"])) + ".", "",
-        ("The tuned gains beat the grid's best point on these conditions." if tuned["success_rate"] > grid_best["success_rate"]
-         else f"The surrogate's optimum is not the real controller's best here: the grid's best point (chosen on the "
-              f"training conditions with the real rollout) converges on "
-              f"{int(round(grid_best['success_rate'] * grid_best['n']))} held-out conditions, the tuned gains on "
-              f"{int(round(tuned['success_rate'] * tuned['n']))}, with {fmt(grid_best['max_abs_tau'] / max(tuned['max_abs_tau'], 1e-12))} "
-              f"times the tuned gains' peak torque.") + " "
-        + ("Under every setting most failures are runs still steering at the horizon (timeout): with the stop "
-           "rule steering goes on until the PL is at rest within 1e-6 rad and rad/s. " if _mostly_timeout(cmp) else "")
+        "- Statuses: " + "; ".join(f"{g}: {st}" for g, st in zip(cmp["gains"], cmp["statuses"])) + ".",
+        "",
+        (
+            "The tuned gains beat the grid's best point on these conditions."
+            if tuned["success_rate"] > grid_best["success_rate"]
+            else "The surrogate's optimum is not the real controller's best here: the grid's best point (chosen on the "
+            f"training conditions with the real rollout) converges on "
+            f"{int(round(grid_best['success_rate'] * grid_best['n']))} held-out conditions, the tuned gains on "
+            f"{int(round(tuned['success_rate'] * tuned['n']))}, with "
+            f"{fmt(grid_best['max_abs_tau'] / max(tuned['max_abs_tau'], 1e-12))} times the tuned gains' peak torque."
+        )
+        + " "
+        + (
+            "Under every setting most failures are runs still steering at the horizon (timeout): with the stop "
+            "rule steering goes on until the PL is at rest within 1e-6 rad and rad/s. "
+            if _mostly_timeout(cmp)
+            else ""
+        )
         + "One seed, one case: no general claim. The loss does not see the PL state that stage 1 leaves, "
         "which decides whether S_b is ever entered (`not_switched`); the robust profile's approach cycles "
-        "(not used here) address that failure directly ([Monte Carlo](monte_carlo.md)).", "",
-        "![comparison](tuning/comparison.png)", "",
-        "![loss and parameters per iteration](tuning/loss.png)", "",
-        "## Comparison table", "", md(show, ".4g"), "",
-        "The caption `pmlum tune` writes with it:", "", comparison_markdown(res).split("\n\n")[0], "",
-        "## The grid (training conditions)", "",
-        md(grid[["P", "D", "success_rate", "t_converged_median", "t1_median", "t1_reached", "max_abs_tau"]], ".4g"), "",
+        "(not used here) address that failure directly ([Monte Carlo](monte_carlo.md)).",
+        "",
+        "![comparison](tuning/comparison.png)",
+        "",
+        "![loss and parameters per iteration](tuning/loss.png)",
+        "",
+        "## Comparison table",
+        "",
+        md(show, ".4g"),
+        "",
+        "The caption `pmlum tune` writes with it:",
+        "",
+        comparison_markdown(res).split("\n\n")[0],
+        "",
+        "## The grid (training conditions)",
+        "",
+        md(grid[["P", "D", "success_rate", "t_converged_median", "t1_median", "t1_reached", "max_abs_tau"]], ".4g"),
+        "",
         "Files: [tuned.toml](tuning/tuned.toml) (read by `pmlum simulate --params`), "
         "[comparison.csv](tuning/comparison.csv), [grid.csv](tuning/grid.csv).",
     ]

@@ -70,7 +70,9 @@ def test_monte_carlo_quick(tmp_path):
         assert len(res["frames"][name]) == 40
     # the two studies draw the same rows
     a, b = (res["frames"][n] for n in monte_carlo.STUDIES)
-    np.testing.assert_array_equal(a[["q0_1", "qd0_3", "dist", "model_error"]], b[["q0_1", "qd0_3", "dist", "model_error"]])
+    np.testing.assert_array_equal(
+        a[["q0_1", "qd0_3", "dist", "model_error"]], b[["q0_1", "qd0_3", "dist", "model_error"]]
+    )
     _image(tmp_path / "monte_carlo_levels.png")
 
 
@@ -92,8 +94,14 @@ def test_roa_quick(tmp_path):
     np.testing.assert_allclose(s["converged_frac"] + s["failed_frac"] + s["still_steering_frac"], 1.0)
     assert len(res["literal"]) == len(res["robust"]) == 36
     assert len(res["one_cycle_summary"]) == 4  # 2 eta pairs x period correction off/on
-    for name in ("pvp_circle", "pvp_zoom_cycles", "pvp_zoom_error", "initial_angles_literal",
-                 "initial_angles_robust", "one_cycle"):
+    for name in (
+        "pvp_circle",
+        "pvp_zoom_cycles",
+        "pvp_zoom_error",
+        "initial_angles_literal",
+        "initial_angles_robust",
+        "one_cycle",
+    ):
         _image(tmp_path / "roa" / f"{name}.png")
 
 
@@ -163,7 +171,13 @@ def test_readme_links_stay_inside_the_repository():
     for link in links:
         assert not link.startswith(("http://", "https://", "/", "..")), link
         assert (ROOT / link).exists(), link
-    for page in ("docs/method.md", "docs/paper_cases.md", "docs/monte_carlo.md", "docs/roa.md",
-                 "docs/tuning.md", "docs/performance.md"):
+    for page in (
+        "docs/method.md",
+        "docs/paper_cases.md",
+        "docs/monte_carlo.md",
+        "docs/roa.md",
+        "docs/tuning.md",
+        "docs/performance.md",
+    ):
         assert page in links, page
         assert (ROOT / page).exists(), page
