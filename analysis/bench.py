@@ -75,7 +75,9 @@ def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3) -> dict:
         jax.block_until_ready(rollout_batch(scn, n_steps))
         runs.append(time.perf_counter() - t)
     run_s = float(np.median(runs))
-    return dict(compile_s=max(first - run_s, 0.0), run_s=run_s, rate=batch * n_steps / run_s)
+    return dict(
+        compile_s=max(first - run_s, 0.0), run_s=run_s, rate=batch * n_steps / run_s, spread=max(runs) / min(runs)
+    )
 
 
 def coefficients(arm) -> np.ndarray:
@@ -293,8 +295,10 @@ def main(argv=None) -> dict:
         f"second, compile time apart, median of {a.repeats} runs; against a NumPy RK4 vectorised over the batch "
         "on the same plant and stage-1 PFL controller (without the switching logic and the steering input, so "
         "it does less work per step) and a SciPy `solve_ivp` (RK45, rtol 1e-8) loop per trajectory on the "
-        "same stage-1 closed loop, counted in equivalent steps of dt = 10 ms. Medians; these shared machines "
-        "are noisy, read the numbers to about 10 %.",
+        "same stage-1 closed loop, counted in equivalent steps of dt = 10 ms. These machines "
+        "are shared and noisy: `spread` is the slowest over the fastest of the timed repeats; other "
+        "processes on the machine slow whole runs down alike, which no spread shows, so compare rows of one run "
+        "only.",
         "",
         md(table),
         "",
