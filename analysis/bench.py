@@ -25,6 +25,7 @@ process; memory is flat in the horizon, so a 1 s horizon is used). Writes
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -275,7 +276,11 @@ def main(argv=None) -> dict:
     (out / NAME).mkdir(exist_ok=True)
     clock = Timer()
     c = cpu()
+    load0 = os.getloadavg()[0]
     df, extra = run(quick=a.quick, repeats=a.repeats)
+    extra["load average (1 min) at the start and the end"] = (
+        f"{load0:.2f}, {os.getloadavg()[0]:.2f} on {c['cores']} cores"
+    )
     df.to_csv(out / NAME / "bench.csv", index=False)
     table = df.rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)", "compile_s": "compile s"})
     r = df.set_index(["impl", "batch"])["rate"]

@@ -155,7 +155,11 @@ def main(argv=None) -> dict:
         "- Statuses: " + "; ".join(f"{g}: {st}" for g, st in zip(cmp["gains"], cmp["statuses"])) + ".",
         "",
         (
-            "The tuned gains beat the grid's best point on these conditions."
+            f"The tuned gains converge on {int(round(tuned['success_rate'] * tuned['n']))} held-out conditions, the "
+            f"grid's best point on {int(round(grid_best['success_rate'] * grid_best['n']))} and the paper's gains on "
+            f"{int(round(paper['success_rate'] * paper['n']))} (paired against the paper's: p = "
+            f"{fmt(tuned['mcnemar_p'])} and {fmt(grid_best['mcnemar_p'])}); the tuned gains' peak torque is "
+            f"{fmt(tuned['max_abs_tau'] / max(paper['max_abs_tau'], 1e-12))} times the paper's."
             if tuned["success_rate"] > grid_best["success_rate"]
             else "The surrogate's optimum is not the real controller's best here: the grid's best point (chosen on the "
             f"training conditions with the real rollout) converges on "

@@ -28,9 +28,9 @@ def _page(path: Path) -> str:
     text = path.read_text()
     assert re.search(r"^\|.*\|\n\|[-:| ]+\|$", text, re.M), "no Markdown table"
     assert "Quick mode" in text  # the page says its numbers mean nothing
-    for link in re.findall(r"\]\(([^)#]+)", text):  # relative links resolve next to the page
+    for link in re.findall(r"\]\(([^)#]+)", text):  # own files next to the page, other pages in docs/
         if not link.startswith("http") and not link.startswith("../"):
-            assert (path.parent / link).exists(), link
+            assert (path.parent / link).exists() or (ROOT / "docs" / link).exists(), link
     return text
 
 
