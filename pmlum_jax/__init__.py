@@ -13,7 +13,6 @@ from .host import host_settings as host_settings
 _apply_on_import()  # the ISA cap, one device per core, x64: see pmlum_jax/host.py (opt-outs there)
 
 from .cases import paper_case as paper_case
-from .params import ControlParams as ControlParams
 from .controllers import s_a as s_a
 from .controllers import s_b as s_b
 from .controllers import steering_amplitude as steering_amplitude
@@ -27,6 +26,7 @@ from .model import kinetic_energy as kinetic_energy
 from .model import mass_matrix as mass_matrix
 from .model import preset as preset
 from .model import pvp_params as pvp_params
+from .params import ControlParams as ControlParams
 from .simulation import Scenario as Scenario
 from .simulation import make_scenario as make_scenario
 from .simulation import rollout as rollout

@@ -22,13 +22,12 @@ from types import SimpleNamespace
 import matplotlib
 
 matplotlib.use("Agg")
+import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import ListedColormap, SymLogNorm  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
-
-import jax  # noqa: E402
 
 from . import controllers as C  # noqa: E402
 from .cases import PAPER, paper_case  # noqa: E402
@@ -312,7 +311,10 @@ def summarize_roa(df: pd.DataFrame) -> pd.DataFrame:
     for (e1, e2), g in df.groupby(["eta1", "eta2"], sort=False):
         adm = g[g["admissible"]]
         k = len(adm)
-        frac = (lambda m: m.sum() / k if k else np.nan)
+
+        def frac(mask, k=k):
+            return mask.sum() / k if k else np.nan
+
         rows.append({"eta1": e1, "eta2": e2, "cells": len(g), "admissible": k,
                      "admissible_frac": k / len(g),
                      "converged_frac": frac(adm["outcome"].eq("converged")),

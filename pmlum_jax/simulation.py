@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import controllers as C
-from .integrator import rk4_step
 from .errors import UserError
+from .integrator import rk4_step
 from .model import Arm, endpoint, mass_and_bias, mass_bias_terms, relative_trig, solve_terms
 from .params import resolve
 

@@ -555,7 +555,7 @@ def evaluate(c, cond, settings, opts, t_final, dt) -> list[dict]:
     batch = jax.tree.map(lambda *x: jnp.concatenate(x), *per)
     met = jax.tree.map(np.asarray, rollout_batch(batch, n_steps_for(t_final, dt)))
     B = cond.q0.shape[0]
-    return [jax.tree.map(lambda x: x[i * B:(i + 1) * B], met) for i in range(len(settings))]
+    return [jax.tree.map(lambda x, i=i: x[i * B:(i + 1) * B], met) for i in range(len(settings))]
 
 
 def summarise(met: dict) -> dict:

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 import pmlum_jax as pj
-from pmlum_jax.simulation import stack
-from pmlum_jax.simulation import rollout, rollout_batch
+from pmlum_jax.simulation import rollout, rollout_batch, stack
 
 QD = np.array([1.4290, -1.0792, -1.8458])
 
@@ -79,6 +78,7 @@ def test_diverging_row_is_flagged_not_fatal():
 def test_rollout_batch_pads_to_the_devices_and_unpads():
     """An odd batch over the host devices gives each row's single-run result, unpadded."""
     import jax
+
     from pmlum_jax.simulation import rollout, rollout_batch, stack
 
     arm = pj.preset("AAP1")

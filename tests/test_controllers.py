@@ -4,13 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_arm
 
 import pmlum_jax as pj
 from pmlum_jax import controllers as C
-from pmlum_jax.simulation import stack
-from pmlum_jax.simulation import rollout, rollout_batch
-
-from conftest import random_arm
+from pmlum_jax.simulation import rollout, rollout_batch, stack
 
 QD_AAP1 = np.array([1.4290, -1.0792, -1.8458])
 

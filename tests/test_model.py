@@ -4,12 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_arm
 
 import pmlum_jax as pj
 from pmlum_jax.integrator import odeint
 from pmlum_jax.model import pvp_mass_and_bias, solve_spd
-
-from conftest import random_arm
 
 
 def lagrangian_dynamics(arm, q, qd, tau):

@@ -9,7 +9,6 @@ from pmlum_jax import tuning as T
 from pmlum_jax.cli import main
 from pmlum_jax.sweep import read_params
 
-
 # small but complete: model error, a disturbance on every joint, per-joint gains and eta
 CFG = T.LossConfig(horizon=2.0, dt=0.05, K=2, n_sub=16, w_tau=1.0, w_pl=10.0)  # 8 substeps diverge on a 0.74 s cycle
 SAMPLING = T.Sampling(q0_std=0.1, pl_vel=0.01, dist_max=0.002, model_error=0.05)

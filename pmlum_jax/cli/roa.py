@@ -11,10 +11,20 @@ import pandas as pd
 
 from ..cases import PAPER
 from ..io import new_out_dir
+from ..roa import (
+    MIN_STEPS_PER_CYCLE,
+    failure_table,
+    initial_angle_map,
+    one_cycle_map,
+    pl_angle_grid,
+    plot_one_cycle,
+    plot_roa,
+    roa_map,
+    summarize_one_cycle,
+    summarize_roa,
+    velocity_grid,
+)
 from .options import add_control_options, control_from_args
-from ..roa import (MIN_STEPS_PER_CYCLE, failure_table, initial_angle_map, one_cycle_map, pl_angle_grid,
-                   plot_one_cycle, plot_roa, roa_map, summarize_one_cycle, summarize_roa, velocity_grid)
-
 
 _SKIP = ("P", "D", "eta1", "eta2")  # the maps keep the preset's gains; its --eta takes pairs
 

@@ -16,11 +16,11 @@ import dataclasses
 import functools
 import hashlib
 import json
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import tomllib
 
 from ..errors import UserError
 from ..model import PRESETS, Arm
