@@ -34,4 +34,3 @@ from .simulation import rollout_batch as rollout_batch
 from .simulation import simulate as simulate
 
 __version__ = "0.1.0"
-

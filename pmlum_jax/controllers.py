@@ -191,8 +191,15 @@ def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt
     T = _even_steps(steering_period(cp, q20, v0, q2d), dt)
     N = _gain_N(arm, st)
     A = steering_amplitude(cp, N, T, q20, v0)
-    return st._replace(mode=jnp.full_like(st.mode, STEER), t_c=t, T=T, A=A, n_cycles=st.n_cycles + 1,
-                       v_c=v0, dv_pred=_predicted_dv(N, A, T, q20))
+    return st._replace(
+        mode=jnp.full_like(st.mode, STEER),
+        t_c=t,
+        T=T,
+        A=A,
+        n_cycles=st.n_cycles + 1,
+        v_c=v0,
+        dv_pred=_predicted_dv(N, A, T, q20),
+    )
 
 
 def learned_gain(cp: ControlParams, st: SteerState, v):
@@ -309,8 +316,14 @@ def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
     drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
     steer = switch | (steer_end & ~at_rest & sb) | (drifted & sb)
-    new = SteerState(*(jnp.where(steer, a, jnp.where(approach, b, c)) for a, b, c in zip(
-        start_cycle(arm, cp, st, t, q2, v, q2d, dt), approach_cycle(arm, cp, st, t, q2, v, dv, dt), st)))
+    new = SteerState(
+        *(
+            jnp.where(steer, a, jnp.where(approach, b, c))
+            for a, b, c in zip(
+                start_cycle(arm, cp, st, t, q2, v, q2d, dt), approach_cycle(arm, cp, st, t, q2, v, dv, dt), st
+            )
+        )
+    )
     to_stage1 = (steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb)
     mode = jnp.where(steer_end & at_rest, DONE, jnp.where(to_stage1, STAGE1, new.mode))
     return new._replace(mode=mode)

@@ -31,8 +31,19 @@ def ik_objective(arm: Arm, q, target):
 
 
 @partial(jax.jit, static_argnames=("pop_size", "periodic"))
-def de_search(arm: Arm, target, key, lower, upper, pop_size: int = 64, generations=4000,
-              F=(0.5, 1.0), CR=0.9, periodic: bool = False, stop_below=1e-12):
+def de_search(
+    arm: Arm,
+    target,
+    key,
+    lower,
+    upper,
+    pop_size: int = 64,
+    generations=4000,
+    F=(0.5, 1.0),
+    CR=0.9,
+    periodic: bool = False,
+    stop_below=1e-12,
+):
     """DE/rand/1/bin minimising :func:`ik_objective` within ``[lower, upper]``.
 
     Stops after ``generations`` or once the best cost is below ``stop_below``.
@@ -56,8 +67,7 @@ def de_search(arm: Arm, target, key, lower, upper, pop_size: int = 64, generatio
         ka, kb, kc, kf = jax.random.split(kg, 4)
         f = jax.random.uniform(kf, (), dtype=lower.dtype, minval=F[0], maxval=F[1])
         # three distinct partners per member, all different from the member itself
-        r = jax.vmap(lambda k: jax.random.choice(k, pop_size - 1, (3,), replace=False))(
-            jax.random.split(ka, pop_size))
+        r = jax.vmap(lambda k: jax.random.choice(k, pop_size - 1, (3,), replace=False))(jax.random.split(ka, pop_size))
         idx = jnp.arange(pop_size)[:, None]
         r = r + (r >= idx)
         mutant = pop[r[:, 0]] + f * (pop[r[:, 1]] - pop[r[:, 2]])
@@ -81,8 +91,16 @@ def de_search(arm: Arm, target, key, lower, upper, pop_size: int = 64, generatio
     return pop[best], cost[best]
 
 
-def solve_ik(arm: Arm, target, seed: int = 0, bounds=None, pop_size: int = 64,
-             generations: int = 4000, tol: float = 1e-9, strict: bool = True) -> IKResult:
+def solve_ik(
+    arm: Arm,
+    target,
+    seed: int = 0,
+    bounds=None,
+    pop_size: int = 64,
+    generations: int = 4000,
+    tol: float = 1e-9,
+    strict: bool = True,
+) -> IKResult:
     """Target angles ``q_d`` reaching the endpoint ``target = (x_d, y_d)`` (Algorithm 1).
 
     ``bounds``: optional ``(lower, upper)`` joint limits, each of shape (n,); default
@@ -98,17 +116,27 @@ def solve_ik(arm: Arm, target, seed: int = 0, bounds=None, pop_size: int = 64,
     r, reach = float(np.hypot(*target)), float(L.sum())
     inner = max(0.0, 2 * L.max() - reach)
     if r > reach or r < inner:
-        raise ValueError(f"'target' {target.tolist()} is outside the workspace: its distance "
-                         f"{r:.4g} m is not in [{inner:.4g}, {reach:.4g}] m")
-    lo, hi = ((np.full(n, -np.pi), np.full(n, np.pi)) if bounds is None
-              else (np.asarray(b, dtype=float) for b in bounds))
+        raise ValueError(
+            f"'target' {target.tolist()} is outside the workspace: its distance "
+            f"{r:.4g} m is not in [{inner:.4g}, {reach:.4g}] m"
+        )
+    lo, hi = (np.full(n, -np.pi), np.full(n, np.pi)) if bounds is None else (np.asarray(b, dtype=float) for b in bounds)
     if lo.shape != (n,) or hi.shape != (n,) or np.any(lo >= hi):
         raise ValueError(f"'bounds' must be (lower, upper) with {n} entries each and lower < upper")
-    q, err = de_search(arm, jnp.asarray(target), jax.random.PRNGKey(seed), jnp.asarray(lo),
-                       jnp.asarray(hi), pop_size=pop_size, generations=generations,
-                       periodic=bounds is None)
+    q, err = de_search(
+        arm,
+        jnp.asarray(target),
+        jax.random.PRNGKey(seed),
+        jnp.asarray(lo),
+        jnp.asarray(hi),
+        pop_size=pop_size,
+        generations=generations,
+        periodic=bounds is None,
+    )
     q, err = np.asarray(q), float(err)
     if err > tol and strict:
-        raise ValueError(f"IK did not reach 'target' {target.tolist()}: best error {err:.3g} > "
-                         f"tol {tol:g} (joint bounds too tight, or raise 'generations')")
+        raise ValueError(
+            f"IK did not reach 'target' {target.tolist()}: best error {err:.3g} > "
+            f"tol {tol:g} (joint bounds too tight, or raise 'generations')"
+        )
     return IKResult(q, err, err <= tol)

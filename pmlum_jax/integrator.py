@@ -11,6 +11,7 @@ def rk4_step(f, t, x, dt, *args, k1=None):
 
     ``k1``: ``f(t, x, *args)`` when the caller has already evaluated it.
     """
+
     def axpy(a, y, k):
         return jax.tree.map(lambda yi, ki: yi + a * ki, y, k)
 
@@ -18,8 +19,7 @@ def rk4_step(f, t, x, dt, *args, k1=None):
     k2 = f(t + dt / 2, axpy(dt / 2, x, k1), *args)
     k3 = f(t + dt / 2, axpy(dt / 2, x, k2), *args)
     k4 = f(t + dt, axpy(dt, x, k3), *args)
-    return jax.tree.map(lambda xi, a, b, c, d: xi + dt / 6 * (a + 2 * b + 2 * c + d),
-                        x, k1, k2, k3, k4)
+    return jax.tree.map(lambda xi, a, b, c, d: xi + dt / 6 * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
 
 
 def odeint(f, x0, dt, n_steps: int, *args):
@@ -27,6 +27,7 @@ def odeint(f, x0, dt, n_steps: int, *args):
 
     Returns the states at ``t = dt, 2 dt, ..., n_steps dt`` stacked on a leading axis.
     """
+
     def body(x, k):
         x = rk4_step(f, k * dt, x, dt, *args)
         return x, x

@@ -63,14 +63,15 @@ def prepare_out_dir(path, *, flag: str = "--out", overwrite: bool = False, reuse
         entries = sorted(p.name for p in path.iterdir())
         if entries:
             shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
-            raise UserError(f"'{flag}' {path} is not empty (holds {shown}); use --overwrite to replace "
-                            f"its results, or another {flag}")
+            raise UserError(
+                f"'{flag}' {path} is not empty (holds {shown}); use --overwrite to replace "
+                f"its results, or another {flag}"
+            )
     probe = path / f".pmlum-write-test-{os.getpid()}"
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise UserError(f"'{flag}' {path}: cannot create or write this folder "
-                        f"({e.strerror or e})") from None
+        raise UserError(f"'{flag}' {path}: cannot create or write this folder ({e.strerror or e})") from None
     return path

@@ -44,14 +44,17 @@ class Arm(_ArmFields):
         fields = {"m": m, "L": L, "l": l, "J": J}
         if all(_is_concrete(v) for v in fields.values()):
             _validate_arm(fields)
-            fields = {k: jnp.asarray(np.asarray(v, dtype=float)) if isinstance(v, (list, tuple, int, float))
-                      else v for k, v in fields.items()}
+            fields = {
+                k: jnp.asarray(np.asarray(v, dtype=float)) if isinstance(v, (list, tuple, int, float)) else v
+                for k, v in fields.items()
+            }
         return super().__new__(cls, **fields)
 
 
 def _is_concrete(v):
     return isinstance(v, (list, tuple, int, float, np.ndarray)) or (
-        isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer))
+        isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer)
+    )
 
 
 def _validate_arm(fields):
@@ -69,24 +72,23 @@ def _validate_arm(fields):
     n = arrs["m"].shape[-1]
     for name, a in arrs.items():
         if a.shape != arrs["m"].shape:
-            raise ValueError(f"arm field '{name}' has shape {a.shape}, expected {arrs['m'].shape} "
-                             f"(one value per link, like 'm')")
+            raise ValueError(
+                f"arm field '{name}' has shape {a.shape}, expected {arrs['m'].shape} (one value per link, like 'm')"
+            )
     if n < 2:
         raise ValueError(f"arm must have at least 2 links (m active + 1 passive), got {n}")
     if np.any(arrs["l"] > arrs["L"]):
-        raise ValueError(f"arm field 'l' must satisfy l <= L for every link, got "
-                         f"l={arrs['l'].tolist()} L={arrs['L'].tolist()}")
+        raise ValueError(
+            f"arm field 'l' must satisfy l <= L for every link, got l={arrs['l'].tolist()} L={arrs['L'].tolist()}"
+        )
 
 
 # Tables 1-4 of the paper, one row (m, L, l, J) per link (docs/method.md §5).
 PRESETS = {
     "AAP1": [(0.7, 0.7, 0.35, 0.0286), (0.6, 0.6, 0.3, 0.0180), (0.5, 0.5, 0.25, 0.0104)],
-    "AAP2": [(1.258, 0.34, 0.17, 0.0121), (5.686, 0.29, 0.145, 0.0398),
-             (2.162, 0.52, 0.26, 0.0487)],
-    "AAAP1": [(0.6, 0.6, 0.30, 0.0180), (0.8, 0.8, 0.40, 0.0427), (1.0, 1.0, 0.50, 0.0833),
-              (1.0, 1.0, 0.50, 0.0833)],
-    "AAAP2": [(0.5, 0.6, 0.25, 0.0104), (0.6, 0.6, 0.30, 0.0180), (0.6, 0.6, 0.30, 0.0180),
-              (0.8, 0.8, 0.40, 0.0427)],
+    "AAP2": [(1.258, 0.34, 0.17, 0.0121), (5.686, 0.29, 0.145, 0.0398), (2.162, 0.52, 0.26, 0.0487)],
+    "AAAP1": [(0.6, 0.6, 0.30, 0.0180), (0.8, 0.8, 0.40, 0.0427), (1.0, 1.0, 0.50, 0.0833), (1.0, 1.0, 0.50, 0.0833)],
+    "AAAP2": [(0.5, 0.6, 0.25, 0.0104), (0.6, 0.6, 0.30, 0.0180), (0.6, 0.6, 0.30, 0.0180), (0.8, 0.8, 0.40, 0.0427)],
 }
 
 
@@ -122,8 +124,10 @@ def coefficient_terms(arm: Arm):
     m, L, l, J = ([a[i] for i in range(n)] for a in arm)
     outer = _suffix_sums(m[1:]) + [jnp.zeros_like(m[0])]  # sum_{k>i} m_k
     w = [m[j] * l[j] + L[j] * outer[j] for j in range(n)]
-    return [[m[i] * l[i] ** 2 + J[i] + L[i] ** 2 * outer[i] if i == j
-             else L[min(i, j)] * w[max(i, j)] for j in range(n)] for i in range(n)]
+    return [
+        [m[i] * l[i] ** 2 + J[i] + L[i] ** 2 * outer[i] if i == j else L[min(i, j)] * w[max(i, j)] for j in range(n)]
+        for i in range(n)
+    ]
 
 
 def relative_trig(q):
@@ -136,8 +140,7 @@ def relative_trig(q):
     sq, cq = zip(*(sincos(q[j]) for j in range(1, n)))
     sp, cp = [jnp.zeros_like(q[0]), sq[0]], [jnp.ones_like(q[0]), cq[0]]
     for j in range(2, n):  # angle addition: phi_j = phi_{j-1} + q_j
-        sp, cp = (sp + [sp[-1] * cq[j - 1] + cp[-1] * sq[j - 1]],
-                  cp + [cp[-1] * cq[j - 1] - sp[-1] * sq[j - 1]])
+        sp, cp = (sp + [sp[-1] * cq[j - 1] + cp[-1] * sq[j - 1]], cp + [cp[-1] * cq[j - 1] - sp[-1] * sq[j - 1]])
     return sp, cp
 
 
@@ -151,10 +154,8 @@ def mass_bias_terms(arm: Arm, q, qd, trig=None):
     sp, cp = relative_trig(q) if trig is None else trig
     c = coefficient_terms(arm)
     thd2 = [x**2 for x in _prefix_sums([qd[i] for i in range(n)])]
-    Ma = [[c[i][i] if i == j else c[i][j] * (cp[i] * cp[j] + sp[i] * sp[j]) for j in range(n)]
-          for i in range(n)]
-    Ha = [sum(c[i][j] * (sp[i] * cp[j] - cp[i] * sp[j]) * thd2[j] for j in range(n) if j != i)
-          for i in range(n)]
+    Ma = [[c[i][i] if i == j else c[i][j] * (cp[i] * cp[j] + sp[i] * sp[j]) for j in range(n)] for i in range(n)]
+    Ha = [sum(c[i][j] * (sp[i] * cp[j] - cp[i] * sp[j]) * thd2[j] for j in range(n) if j != i) for i in range(n)]
     R = [_suffix_sums(row) for row in Ma]  # R[i][l] = sum_{j >= l} Ma[i][j]
     M = [_suffix_sums([R[i][col] for i in range(n)]) for col in range(n)]  # M[col][k], symmetric
     return M, _suffix_sums(Ha)

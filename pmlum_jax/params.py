@@ -64,47 +64,125 @@ def _p(*args, **kw) -> Param:
 
 
 CONTROL = (
-    _p("P", 1.0, "1/s^2", "stage-1 stiffness gain(s), one value or one per active link (eq. 16)",
-       "gains", 0, lo_open=True),
+    _p(
+        "P",
+        1.0,
+        "1/s^2",
+        "stage-1 stiffness gain(s), one value or one per active link (eq. 16)",
+        "gains",
+        0,
+        lo_open=True,
+    ),
     _p("D", 1.8, "1/s", "stage-1 damping gain(s) (eq. 16)", "gains", 0, lo_open=True),
-    _p("eta1", 0.5, "", "PL angle convergence coefficient per cycle (eqs. 39, 41)", lo=0, hi=1, hi_open=True,
-       robust=0.7),
-    _p("eta2", 0.5, "", "PL velocity convergence coefficient per cycle (eqs. 40, 43)", lo=0, hi=1, hi_open=True,
-       robust=0.7),
+    _p(
+        "eta1",
+        0.5,
+        "",
+        "PL angle convergence coefficient per cycle (eqs. 39, 41)",
+        lo=0,
+        hi=1,
+        hi_open=True,
+        robust=0.7,
+    ),
+    _p(
+        "eta2",
+        0.5,
+        "",
+        "PL velocity convergence coefficient per cycle (eqs. 40, 43)",
+        lo=0,
+        hi=1,
+        hi_open=True,
+        robust=0.7,
+    ),
     _p("e1", 1e-4, "rad", "S_a angle threshold (eq. 21)", lo=0, lo_open=True, robust=1e-3),
     _p("e2", 1e-4, "rad/s", "S_a velocity threshold (eq. 21)", lo=0, lo_open=True, robust=1e-3),
     _p("tol_q", 1e-3, "rad", "success tolerance on every joint angle", lo=0, lo_open=True),
     _p("tol_v", 1e-3, "rad/s", "success tolerance on every joint velocity", lo=0, lo_open=True),
-    _p("stop_q", 1e-6, "rad", "steering stops at a cycle end with the PL this close to q2d ... (§7.1)",
-       lo=0, lo_open=True),
+    _p(
+        "stop_q",
+        1e-6,
+        "rad",
+        "steering stops at a cycle end with the PL this close to q2d ... (§7.1)",
+        lo=0,
+        lo_open=True,
+    ),
     _p("stop_v", 1e-6, "rad/s", "... and this slow: 'at rest' of Algorithm 2 (§7.1)", lo=0, lo_open=True),
-    _p("sb_margin", 0.0, "", "switch only this fraction of the way from the S_b edge to q2d (§6)",
-       lo=0, hi=1, hi_open=True, robust=0.5),
-    _p("A_max", float("inf"), "rad/s^2", "cap on every cycle's amplitude A (§6)", lo=0, lo_open=True,
-       allow_inf=True, robust=10.0),
-    _p("link_m_feedback", False, "", "PD feedback of link m around its planned path in stage 2 (§6)",
-       "switch", robust=True),
-    _p("period_correction", False, "", "eq. 41 with the mean (1 + eta2) v0 / 2 of the cycle's velocity (§6)",
-       "switch", robust=True),
-    _p("approach", False, "", "bring the PL into S_b with approach cycles of link m (§7.2)", "switch",
-       robust=True),
+    _p(
+        "sb_margin",
+        0.0,
+        "",
+        "switch only this fraction of the way from the S_b edge to q2d (§6)",
+        lo=0,
+        hi=1,
+        hi_open=True,
+        robust=0.5,
+    ),
+    _p(
+        "A_max",
+        float("inf"),
+        "rad/s^2",
+        "cap on every cycle's amplitude A (§6)",
+        lo=0,
+        lo_open=True,
+        allow_inf=True,
+        robust=10.0,
+    ),
+    _p(
+        "link_m_feedback",
+        False,
+        "",
+        "PD feedback of link m around its planned path in stage 2 (§6)",
+        "switch",
+        robust=True,
+    ),
+    _p(
+        "period_correction",
+        False,
+        "",
+        "eq. 41 with the mean (1 + eta2) v0 / 2 of the cycle's velocity (§6)",
+        "switch",
+        robust=True,
+    ),
+    _p("approach", False, "", "bring the PL into S_b with approach cycles of link m (§7.2)", "switch", robust=True),
     _p("approach_v", 0.05, "rad/s", "PL speed the approach cycles aim for (§7.2)", lo=0, lo_open=True),
     _p("approach_T", 2.0, "s", "period of an approach cycle (§7.2)", lo=0, lo_open=True),
-    _p("approach_wait", 30.0, "s", "longest drift into S_b (or to q2d inside it) waited for (§7.2)",
-       lo=0, lo_open=True),
-    _p("settled", False, "", "judge the PL by the state it will have once the links are at rest at "
-       "their targets (first order, §7.5)", "switch", robust=True),
-    _p("adapt", False, "", "learn the ratio of measured to predicted velocity change of a cycle (eq. 36) "
-       "and scale the next amplitude by it (§7.5)", "switch", robust=True),
-    _p("dob_tau", 0.0, "s", "time constant of the disturbance observer on the active joints; 0 = off (§7.3)",
-       lo=0, robust=0.5),
+    _p(
+        "approach_wait", 30.0, "s", "longest drift into S_b (or to q2d inside it) waited for (§7.2)", lo=0, lo_open=True
+    ),
+    _p(
+        "settled",
+        False,
+        "",
+        "judge the PL by the state it will have once the links are at rest at their targets (first order, §7.5)",
+        "switch",
+        robust=True,
+    ),
+    _p(
+        "adapt",
+        False,
+        "",
+        "learn the ratio of measured to predicted velocity change of a cycle (eq. 36) "
+        "and scale the next amplitude by it (§7.5)",
+        "switch",
+        robust=True,
+    ),
+    _p(
+        "dob_tau",
+        0.0,
+        "s",
+        "time constant of the disturbance observer on the active joints; 0 = off (§7.3)",
+        lo=0,
+        robust=0.5,
+    ),
 )
 BY_NAME = {p.name: p for p in CONTROL}
 SCALARS = tuple(p.name for p in CONTROL if p.kind != "gains")
 
 ControlParams = NamedTuple("ControlParams", [(p.name, object) for p in CONTROL])
-ControlParams.__doc__ = ("Controller parameters of one trajectory, all arrays so a sweep can vary them "
-                         "(declared in :data:`CONTROL`): " + ", ".join(p.name for p in CONTROL) + ".")
+ControlParams.__doc__ = (
+    "Controller parameters of one trajectory, all arrays so a sweep can vary them "
+    "(declared in :data:`CONTROL`): " + ", ".join(p.name for p in CONTROL) + "."
+)
 
 
 def check_value(name: str, value, m: int | None = None) -> np.ndarray:
@@ -164,8 +242,10 @@ def resolve(m: int, profile: str = "paper", **given) -> dict:
         if value is None:
             value = p.value(profile)
         elif p.kind == "switch" and p.value(profile) and not value:
-            raise UserError(f"'{p.name}' = false contradicts profile '{profile}', which turns it on; "
-                            f"use profile 'paper' to pick remedies one by one")
+            raise UserError(
+                f"'{p.name}' = false contradicts profile '{profile}', which turns it on; "
+                f"use profile 'paper' to pick remedies one by one"
+            )
         out[p.name] = check_value(p.name, value, m)
     return out
 
@@ -178,11 +258,13 @@ def check_profile(profile) -> str:
 
 def option_table() -> str:
     """The README's option table, in Markdown, from :data:`CONTROL`."""
+
     def fmt(v):
         return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}"
 
     rows = ["| option | unit | paper | robust | accepted | what it does |", "|---|---|---|---|---|---|"]
     for p in CONTROL:
-        rows.append(f"| `{p.name}` | {p.unit or '-'} | {fmt(p.default)} | {fmt(p.value('robust'))} | "
-                    f"{p.accepted()} | {p.doc} |")
+        rows.append(
+            f"| `{p.name}` | {p.unit or '-'} | {fmt(p.default)} | {fmt(p.value('robust'))} | {p.accepted()} | {p.doc} |"
+        )
     return "\n".join(rows)

@@ -66,8 +66,18 @@ def _steering_spans(ax, t, mode):
     return True
 
 
-def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str = "", *,
-                    t1=float("nan"), t_converged=float("nan"), tol_q=None, status=None):
+def plot_trajectory(
+    traj: dict,
+    q_d,
+    target,
+    t_switch=float("nan"),
+    title: str = "",
+    *,
+    t1=float("nan"),
+    t_converged=float("nan"),
+    tol_q=None,
+    status=None,
+):
     """The paper's Figures 2-13 and what decides the outcome, in 5 panels.
 
     Top: joint angles, continuous (each shifted by whole turns to start within pi of its
@@ -88,8 +98,13 @@ def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str =
     fig = plt.figure(figsize=(12, 9.6))
     gs = fig.add_gridspec(3, 2, height_ratios=[1, 1, 1.15])
     a_q = fig.add_subplot(gs[0, 0])
-    panels = [a_q, fig.add_subplot(gs[0, 1], sharex=a_q), fig.add_subplot(gs[1, 0], sharex=a_q),
-              fig.add_subplot(gs[1, 1], sharex=a_q), fig.add_subplot(gs[2, :], sharex=a_q)]
+    panels = [
+        a_q,
+        fig.add_subplot(gs[0, 1], sharex=a_q),
+        fig.add_subplot(gs[1, 0], sharex=a_q),
+        fig.add_subplot(gs[1, 1], sharex=a_q),
+        fig.add_subplot(gs[2, :], sharex=a_q),
+    ]
     a_q, a_v, a_tau, a_xy, a_err = panels
     names = [f"q{i + 1} ({'passive' if i == n - 1 else 'active'})" for i in range(n)]
 
@@ -101,8 +116,13 @@ def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str =
     a_spin = a_q.twinx() if spin else None
     for i in range(n):
         ax = a_spin if i in spin else a_q
-        ax.plot(t, qc[:, i], f"C{i}", ls="-" if i not in spin else "-.",
-                label=names[i] + (", right axis" if i in spin else ""))
+        ax.plot(
+            t,
+            qc[:, i],
+            f"C{i}",
+            ls="-" if i not in spin else "-.",
+            label=names[i] + (", right axis" if i in spin else ""),
+        )
         if i not in spin:
             a_q.axhline(q_d[i], color=f"C{i}", ls=":", lw=1)
     q_title = "joint angles, continuous (dotted: targets)"
@@ -121,8 +141,9 @@ def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str =
         _band(a_tau, t, tau[:, i], f"C{i}", f"tau{i + 1}", lw=0.8)
     lim, top = _robust_limit(tau[:, : n - 1])
     a_tau.set_ylim(-lim, lim)
-    tau_title = "active torques" + (f" (clipped at the 99th percentile; max |tau| = {top:.3g} N m)"
-                                    if top > lim else "")
+    tau_title = "active torques" + (
+        f" (clipped at the 99th percentile; max |tau| = {top:.3g} N m)" if top > lim else ""
+    )
     ep = np.asarray(traj["endpoint"], float)
     for j, lab in enumerate("xy"):
         _band(a_xy, t, ep[:, j], f"C{j}", lab)
@@ -140,8 +161,11 @@ def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str =
     final = ", ".join(f"{e:.2g}" for e in err[-1])
     err_title = f"angle errors, wrapped (final: {final} rad; floor {floor:g})" + (f"; {status}" if status else "")
 
-    events = [(t1, "tab:green", ":", "t1 (S_a reached)"), (t_switch, "k", "--", "stage switch"),
-              (t_converged, "tab:green", "-", "t_converged")]
+    events = [
+        (t1, "tab:green", ":", "t1 (S_a reached)"),
+        (t_switch, "k", "--", "stage switch"),
+        (t_converged, "tab:green", "-", "t_converged"),
+    ]
     shaded = False
     for a in panels:
         shaded = _steering_spans(a, t, traj.get("mode")) or shaded
@@ -149,9 +173,13 @@ def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str =
             if tv is not None and np.isfinite(tv):
                 a.axvline(tv, color=c, ls=ls, lw=1.2, label=lab if a is a_err else None)
         a.grid(alpha=0.3)
-    for a, yl, tt in ((a_q, "angle [rad]", q_title), (a_v, "velocity [rad/s]", v_title),
-                      (a_tau, "torque [N m]", tau_title), (a_xy, "endpoint [m]", "endpoint (dotted: target)"),
-                      (a_err, "|error| [rad]", err_title)):
+    for a, yl, tt in (
+        (a_q, "angle [rad]", q_title),
+        (a_v, "velocity [rad/s]", v_title),
+        (a_tau, "torque [N m]", tau_title),
+        (a_xy, "endpoint [m]", "endpoint (dotted: target)"),
+        (a_err, "|error| [rad]", err_title),
+    ):
         a.set_ylabel(yl)
         a.set_title(tt, fontsize=9)
         handles, labels = a.get_legend_handles_labels()
@@ -163,8 +191,7 @@ def plot_trajectory(traj: dict, q_d, target, t_switch=float("nan"), title: str =
 
             handles.append(Patch(color="tab:blue", alpha=0.15, label="stage 2 (shaded)"))
             labels.append("stage 2 (shaded)")
-        a.legend(handles, labels, fontsize=7, loc="upper right", ncol=2 if a is not a_err else 5,
-                 framealpha=0.85)
+        a.legend(handles, labels, fontsize=7, loc="upper right", ncol=2 if a is not a_err else 5, framealpha=0.85)
     a_xy.set_xlabel("t [s]")
     a_tau.set_xlabel("t [s]")
     a_err.set_xlabel("t [s]")

@@ -92,9 +92,11 @@ def quantile_table(df: pd.DataFrame) -> pd.DataFrame:
     """p10/p50/p90 of ``t_converged`` over converged rows and of ``final_endpoint_error`` over
     all rows and over converged rows (non-finite values left out; NaN when there are none)."""
     ok = _success(df)
-    rows = [("t_converged [s], converged rows", df["t_converged"][ok]),
-            ("final_endpoint_error [m], all rows", df["final_endpoint_error"]),
-            ("final_endpoint_error [m], converged rows", df["final_endpoint_error"][ok])]
+    rows = [
+        ("t_converged [s], converged rows", df["t_converged"][ok]),
+        ("final_endpoint_error [m], all rows", df["final_endpoint_error"]),
+        ("final_endpoint_error [m], converged rows", df["final_endpoint_error"][ok]),
+    ]
     out = []
     for name, v in rows:
         v = _finite(v)
@@ -176,8 +178,11 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
         a.errorbar(t[name], t["rate"], yerr=yerr, fmt="o-", ms=4, capsize=3, lw=1)
         a.xaxis.set_major_locator(plt.MaxNLocator(5))
         a.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useOffset=False)
-    fig.suptitle(f"Success rate (status = converged) by sweep axis\n95 % Wilson CI; {len(df)} rows"
-                 + ("; y-axis zoomed to the rates and their CIs" if ylim[1] - ylim[0] < 0.9 else ""), fontsize=11)
+    fig.suptitle(
+        f"Success rate (status = converged) by sweep axis\n95 % Wilson CI; {len(df)} rows"
+        + ("; y-axis zoomed to the rates and their CIs" if ylim[1] - ylim[0] < 0.9 else ""),
+        fontsize=11,
+    )
     fig.tight_layout()
     return fig
 
@@ -185,8 +190,9 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
 def _ecdf(ax, values, label):
     v = np.sort(_finite(values))
     if len(v):
-        ax.step(np.concatenate([[v[0]], v]), np.arange(len(v) + 1) / len(v), where="post",
-                label=f"{label} (n = {len(v)})")
+        ax.step(
+            np.concatenate([[v[0]], v]), np.arange(len(v) + 1) / len(v), where="post", label=f"{label} (n = {len(v)})"
+        )
     return v
 
 
@@ -284,16 +290,27 @@ def report_markdown(df: pd.DataFrame, axes, bins: int = 10, images=(), incomplet
     rate = k / n if n else float("nan")
     md = ["# Monte Carlo robustness report", ""]
     if incomplete:
-        md += [f"> **{incomplete}**: every number below is over the finished rows only; re-run the "
-               "sweep command on the same folder to finish it, then the report.", ""]
+        md += [
+            f"> **{incomplete}**: every number below is over the finished rows only; re-run the "
+            "sweep command on the same folder to finish it, then the report.",
+            "",
+        ]
     md += [
-          f"- trajectories: {n}",
-          f"- sweep axes: {', '.join(axes) if axes else 'none'}",
-          f"- success (status = converged): {k} of {n} = {_fmt(rate)} "
-          f"(95 % Wilson CI {_fmt(lo)} to {_fmt(hi)})", "",
-          "## Quantiles", "", _md_table(quantile_table(df)), "",
-          "## Status", "", _md_table(status_counts(df)), "",
-          "## Success by axis", ""]
+        f"- trajectories: {n}",
+        f"- sweep axes: {', '.join(axes) if axes else 'none'}",
+        f"- success (status = converged): {k} of {n} = {_fmt(rate)} (95 % Wilson CI {_fmt(lo)} to {_fmt(hi)})",
+        "",
+        "## Quantiles",
+        "",
+        _md_table(quantile_table(df)),
+        "",
+        "## Status",
+        "",
+        _md_table(status_counts(df)),
+        "",
+        "## Success by axis",
+        "",
+    ]
     for a in axes:
         t = success_by_axis(df, a, bins)
         note = f" ({bins} equal-width bins, centres shown)" if df[a].nunique() > bins else ""
@@ -324,8 +341,11 @@ def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10, incomplet
     for a in axes:
         success_by_axis(df, a, bins).to_csv(put(f"success_by_{a}.csv"), index=False)
     status_counts(df).to_csv(put("status_counts.csv"), index=False)
-    figures = [("success rate by axis", "success_by_axis.png", plot_success_by_axis(df, axes, bins)),
-               ("ECDFs", "ecdfs.png", plot_ecdfs(df)), ("status counts", "status.png", plot_status(df))]
+    figures = [
+        ("success rate by axis", "success_by_axis.png", plot_success_by_axis(df, axes, bins)),
+        ("ECDFs", "ecdfs.png", plot_ecdfs(df)),
+        ("status counts", "status.png", plot_status(df)),
+    ]
     for _, name, fig in figures:
         if incomplete:
             fig.text(0.01, 0.995, incomplete, ha="left", va="top", fontsize=9, color="tab:red")

@@ -85,26 +85,36 @@ def _grid_cells(x, y, etas, xname, yname) -> pd.DataFrame:
     etas = _etas(etas)
     e, X, Y = np.meshgrid(np.arange(len(etas)), np.asarray(x, float), np.asarray(y, float), indexing="ij")
     e = e.ravel()
-    return pd.DataFrame({"eta1": np.array([p[0] for p in etas])[e], "eta2": np.array([p[1] for p in etas])[e],
-                         xname: X.ravel(), yname: Y.ravel()})
+    return pd.DataFrame(
+        {
+            "eta1": np.array([p[0] for p in etas])[e],
+            "eta2": np.array([p[1] for p in etas])[e],
+            xname: X.ravel(),
+            yname: Y.ravel(),
+        }
+    )
 
 
 # ----------------------------------------------------------------------------- runs
 
 
-def _run_cells(name, preset, q_d, cells: pd.DataFrame, axes: dict, base: dict, dt, t_final,
-               out, progress, chunk_size, case="A") -> pd.DataFrame:
+def _run_cells(
+    name, preset, q_d, cells: pd.DataFrame, axes: dict, base: dict, dt, t_final, out, progress, chunk_size, case="A"
+) -> pd.DataFrame:
     """Run ``cells`` (one trajectory each) as one zipped sweep of paper ``case``; returns its rows.
 
     ``axes`` maps a column of ``cells`` to a sweep axis name (``q0_3``, ``eta1``, ...); all
     advance together (one ``zip`` group), so exactly the given cells are simulated.
     """
     n = len(cells)
-    d = {"name": name, "preset": preset, "case": case,
-         "base": {"q_d": [float(x) for x in q_d], **base},
-         "run": {"dt": float(dt), "t_final": float(t_final),
-                 "chunk_size": int(max(2, min(int(chunk_size), n)))},
-         "axes": {ax: {"values": [float(v) for v in cells[col]], "zip": "cell"} for col, ax in axes.items()}}
+    d = {
+        "name": name,
+        "preset": preset,
+        "case": case,
+        "base": {"q_d": [float(x) for x in q_d], **base},
+        "run": {"dt": float(dt), "t_final": float(t_final), "chunk_size": int(max(2, min(int(chunk_size), n)))},
+        "axes": {ax: {"values": [float(v) for v in cells[col]], "zip": "cell"} for col, ax in axes.items()},
+    }
     return run_sweep(d, out=out, progress=progress)
 
 
@@ -126,14 +136,31 @@ def _outcome_columns(df: pd.DataFrame, n_links: int, n_cycles_max: int, dt: floa
     df["converged"] = df["held"] & (df["n_cycles"].fillna(np.inf) <= n_cycles_max)
     df["steps_per_cycle"] = df["T_first"] / dt
     df["resolved"] = df["steps_per_cycle"] >= MIN_STEPS_PER_CYCLE
-    df["outcome"] = np.select([~df["admissible"], df["converged"], df["status"].eq("timeout")],
-                              [NOT_ADMISSIBLE, "converged", "still_steering"], "failed")
+    df["outcome"] = np.select(
+        [~df["admissible"], df["converged"], df["status"].eq("timeout")],
+        [NOT_ADMISSIBLE, "converged", "still_steering"],
+        "failed",
+    )
     return df
 
 
-def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycles_max=N_CYCLES_MAX,
-            dt=0.005, t_final=400.0, out=None, *, q_d=None, q2d=None, cells="admissible",
-            progress=True, chunk_size=1024, **options) -> pd.DataFrame:
+def roa_map(
+    preset="AAP1",
+    q_grid=None,
+    v_grid=None,
+    etas=((0.5, 0.5),),
+    n_cycles_max=N_CYCLES_MAX,
+    dt=0.005,
+    t_final=400.0,
+    out=None,
+    *,
+    q_d=None,
+    q2d=None,
+    cells="admissible",
+    progress=True,
+    chunk_size=1024,
+    **options,
+) -> pd.DataFrame:
     """Outcome of stage 2 from the ideal PVP start over a (q2^0, v0) grid, per (eta1, eta2).
 
     **Arguments:** ``q_grid`` PL angles [rad] (default :func:`pl_angle_grid` (361)),
@@ -178,26 +205,57 @@ def roa_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), n_cycle
     df["status"] = NOT_ADMISSIBLE
     if len(sel):
         base = {"q0": [float(x) for x in q_d], "steer_start": True, **options}
-        sim = _run_cells(f"roa_{preset}", preset, q_d, df.loc[sel],
-                         {"q20": f"q0_{n}", "v0": f"qd0_{n}", "eta1": "eta1", "eta2": "eta2"},
-                         base, dt, t_final, out, progress, chunk_size)
+        sim = _run_cells(
+            f"roa_{preset}",
+            preset,
+            q_d,
+            df.loc[sel],
+            {"q20": f"q0_{n}", "v0": f"qd0_{n}", "eta1": "eta1", "eta2": "eta2"},
+            base,
+            dt,
+            t_final,
+            out,
+            progress,
+            chunk_size,
+        )
         keep = [c for c in sim.columns if c not in ("row", "seed", f"q0_{n}", f"qd0_{n}", "eta1", "eta2")]
         for c in keep:
             if c not in df:
                 df[c] = np.nan if c != "status" else NOT_ADMISSIBLE
             df.loc[sel, c] = sim[c].to_numpy()
     else:
-        for c in ("t1", "t_switch", "n_cycles", "t_first_entry", "t_converged", f"final_q_error_{n}", "A_first",
-                  "T_first"):
+        for c in (
+            "t1",
+            "t_switch",
+            "n_cycles",
+            "t_first_entry",
+            "t_converged",
+            f"final_q_error_{n}",
+            "A_first",
+            "T_first",
+        ):
             df[c] = np.nan
     df = _outcome_columns(df, n, n_cycles_max, dt)
     df["preset"], df["dt"], df["t_final"], df["n_cycles_max"] = str(preset).upper(), dt, t_final, n_cycles_max
     return df
 
 
-def initial_angle_map(preset="AAP1", angles=(2, 3), grid_a=None, grid_b=None, etas=((0.5, 0.5),),
-                      n_cycles_max=N_CYCLES_MAX, dt=0.005, t_final=150.0, out=None, *, case="A",
-                      progress=True, chunk_size=1024, **options) -> pd.DataFrame:
+def initial_angle_map(
+    preset="AAP1",
+    angles=(2, 3),
+    grid_a=None,
+    grid_b=None,
+    etas=((0.5, 0.5),),
+    n_cycles_max=N_CYCLES_MAX,
+    dt=0.005,
+    t_final=150.0,
+    out=None,
+    *,
+    case="A",
+    progress=True,
+    chunk_size=1024,
+    **options,
+) -> pd.DataFrame:
     """Outcome of the full two-stage run over two initial joint angles ``q0_i``, ``q0_j``.
 
     The other initial angles, the velocities, gains and disturbance are the paper case's
@@ -215,11 +273,21 @@ def initial_angle_map(preset="AAP1", angles=(2, 3), grid_a=None, grid_b=None, et
     grid_b = pl_angle_grid(41) if grid_b is None else np.asarray(grid_b, float)
     ca, cb = f"q0_{i}", f"q0_{j}"
     df = _grid_cells(grid_a, grid_b, etas, ca, cb)
-    base = {"q0": [float(x) for x in c["q0"]], "qd0": [float(x) for x in c["qd0"]],
-            "steer_start": False, **options}
-    sim = _run_cells(f"roa_angles_{preset}", preset, c["q_d"], df,
-                     {ca: ca, cb: cb, "eta1": "eta1", "eta2": "eta2"}, base, dt, t_final, out,
-                     progress, chunk_size, case)
+    base = {"q0": [float(x) for x in c["q0"]], "qd0": [float(x) for x in c["qd0"]], "steer_start": False, **options}
+    sim = _run_cells(
+        f"roa_angles_{preset}",
+        preset,
+        c["q_d"],
+        df,
+        {ca: ca, cb: cb, "eta1": "eta1", "eta2": "eta2"},
+        base,
+        dt,
+        t_final,
+        out,
+        progress,
+        chunk_size,
+        case,
+    )
     for col in sim.columns:
         if col not in df and col not in ("row", "seed"):
             df[col] = sim[col].to_numpy()
@@ -232,9 +300,21 @@ def initial_angle_map(preset="AAP1", angles=(2, 3), grid_a=None, grid_b=None, et
     return df
 
 
-def one_cycle_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), period_correction=False,
-                  dt=0.005, out=None, *, q_d=None, q2d=None, progress=True, chunk_size=1024,
-                  **options) -> pd.DataFrame:
+def one_cycle_map(
+    preset="AAP1",
+    q_grid=None,
+    v_grid=None,
+    etas=((0.5, 0.5),),
+    period_correction=False,
+    dt=0.005,
+    out=None,
+    *,
+    q_d=None,
+    q2d=None,
+    progress=True,
+    chunk_size=1024,
+    **options,
+) -> pd.DataFrame:
     """One steering cycle from each admissible ideal PVP start: measured vs predicted ratios.
 
     ``period_correction`` a bool or a sequence of bools (e.g. ``(False, True)`` for the
@@ -262,14 +342,25 @@ def one_cycle_map(preset="AAP1", q_grid=None, v_grid=None, etas=((0.5, 0.5),), p
     df = pd.concat([cells.assign(period_correction=float(c)) for c in corr], ignore_index=True)
     if df.empty:
         raise ValueError("no grid cell lies in S_b (eq. 45): nothing to steer")
-    cp = SimpleNamespace(eta1=df["eta1"].to_numpy(), eta2=df["eta2"].to_numpy(),
-                         period_correction=df["period_correction"].to_numpy())
+    cp = SimpleNamespace(
+        eta1=df["eta1"].to_numpy(), eta2=df["eta2"].to_numpy(), period_correction=df["period_correction"].to_numpy()
+    )
     df["T_eq41"] = np.asarray(C.steering_period(cp, df["q20"].to_numpy(), df["v0"].to_numpy(), q2d_w))
     t_final = (np.ceil(float(df["T_eq41"].max()) / dt) + 4) * dt  # rounded T <= T + dt, whole steps
     base = {"q0": [float(x) for x in q_d], "steer_start": True, **options}
-    sim = _run_cells(f"one_cycle_{preset}", preset, q_d, df,
-                     {"q20": f"q0_{n}", "v0": f"qd0_{n}", "eta1": "eta1", "eta2": "eta2",
-                      "period_correction": "period_correction"}, base, dt, t_final, out, progress, chunk_size)
+    sim = _run_cells(
+        f"one_cycle_{preset}",
+        preset,
+        q_d,
+        df,
+        {"q20": f"q0_{n}", "v0": f"qd0_{n}", "eta1": "eta1", "eta2": "eta2", "period_correction": "period_correction"},
+        base,
+        dt,
+        t_final,
+        out,
+        progress,
+        chunk_size,
+    )
     for col in ("t_switch", "A_first", "T_first", "q_pl_cycle1", "v_pl_cycle1", "status"):
         df[col] = sim[col].to_numpy()
     q20, v0 = df["q20"].to_numpy(), df["v0"].to_numpy()
@@ -315,15 +406,22 @@ def summarize_roa(df: pd.DataFrame) -> pd.DataFrame:
         def frac(mask, k=k):
             return mask.sum() / k if k else np.nan
 
-        rows.append({"eta1": e1, "eta2": e2, "cells": len(g), "admissible": k,
-                     "admissible_frac": k / len(g),
-                     "converged_frac": frac(adm["outcome"].eq("converged")),
-                     "failed_frac": frac(adm["outcome"].eq("failed")),
-                     "still_steering_frac": frac(adm["outcome"].eq("still_steering")),
-                     "reached_frac": frac(adm["reached"]),
-                     "held_over_budget": int((adm["held"] & ~adm["converged"]).sum()),
-                     "median_cycles": adm.loc[adm["converged"], "n_cycles"].median(),
-                     "unresolved": int((~adm["resolved"]).sum())})
+        rows.append(
+            {
+                "eta1": e1,
+                "eta2": e2,
+                "cells": len(g),
+                "admissible": k,
+                "admissible_frac": k / len(g),
+                "converged_frac": frac(adm["outcome"].eq("converged")),
+                "failed_frac": frac(adm["outcome"].eq("failed")),
+                "still_steering_frac": frac(adm["outcome"].eq("still_steering")),
+                "reached_frac": frac(adm["reached"]),
+                "held_over_budget": int((adm["held"] & ~adm["converged"]).sum()),
+                "median_cycles": adm.loc[adm["converged"], "n_cycles"].median(),
+                "unresolved": int((~adm["resolved"]).sum()),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -334,8 +432,10 @@ def failure_table(df: pd.DataFrame, pos_bins=(0, 0.2, 0.4, 0.6, 0.8, 1.0), n_v_b
     if adm.empty:
         return pd.DataFrame()
     v_edges = np.linspace(0, adm["v0"].abs().max(), n_v_bins + 1)
-    for col, x, e in (("position (edge -> q2d)", adm["rel_pos"], np.asarray(pos_bins, float)),
-                      ("|v0| [rad/s]", adm["v0"].abs(), v_edges)):
+    for col, x, e in (
+        ("position (edge -> q2d)", adm["rel_pos"], np.asarray(pos_bins, float)),
+        ("|v0| [rad/s]", adm["v0"].abs(), v_edges),
+    ):
         labels = [f"{lo:.3g}-{hi:.3g}" for lo, hi in zip(e[:-1], e[1:])]
         adm[col] = pd.cut(x, e, labels=labels, include_lowest=True)
     t = adm.groupby(["eta1", "eta2", "position (edge -> q2d)", "|v0| [rad/s]"], observed=True)["converged"].mean()
@@ -350,15 +450,17 @@ def summarize_one_cycle(df: pd.DataFrame, resolved_only=True) -> pd.DataFrame:
     20 steps (``resolved_only``)."""
     d = df[df["resolved"]] if resolved_only else df
     g = d.groupby(["eta1", "eta2", "period_correction"], sort=False)
-    out = g.agg(cells=("misfit_q", "size"),
-                ratio_q_median=("ratio_q", "median"),
-                misfit_q_median_abs=("misfit_q", lambda x: x.abs().median()),
-                misfit_q_max_abs=("misfit_q", lambda x: x.abs().max()),
-                ratio_v_median=("ratio_v", "median"),
-                misfit_v_median_abs=("misfit_v", lambda x: x.abs().median()),
-                misfit_v_max_abs=("misfit_v", lambda x: x.abs().max()),
-                dq_ratio_median=("dq_ratio", "median"),
-                dv_ratio_median=("dv_ratio", "median"))
+    out = g.agg(
+        cells=("misfit_q", "size"),
+        ratio_q_median=("ratio_q", "median"),
+        misfit_q_median_abs=("misfit_q", lambda x: x.abs().median()),
+        misfit_q_max_abs=("misfit_q", lambda x: x.abs().max()),
+        ratio_v_median=("ratio_v", "median"),
+        misfit_v_median_abs=("misfit_v", lambda x: x.abs().median()),
+        misfit_v_max_abs=("misfit_v", lambda x: x.abs().max()),
+        dq_ratio_median=("dq_ratio", "median"),
+        dv_ratio_median=("dv_ratio", "median"),
+    )
     return out.reset_index()
 
 
@@ -366,20 +468,36 @@ def summarize_one_cycle(df: pd.DataFrame, resolved_only=True) -> pd.DataFrame:
 
 # "failed" is a clear red, far from both ends of viridis (dark purple, yellow) used for the cycles
 GREY, FAILED, STEERING = "#cfcfcf", "#e31a1c", "#f28e2b"
-STATUS_COLORS = {"converged": "#2ca02c", "timeout": STEERING, "steering_failed": FAILED,
-                 "diverged": "#6a3d9a", "not_switched": GREY}
+STATUS_COLORS = {
+    "converged": "#2ca02c",
+    "timeout": STEERING,
+    "steering_failed": FAILED,
+    "diverged": "#6a3d9a",
+    "not_switched": GREY,
+}
 # the categories of value="status": the outcome of the criterion (as in the titles); converged
 # = in the tolerance box from t_converged to the horizon within the cycle budget
-OUTCOME_COLORS = {"converged": "#1b7837", "failed": FAILED, "still steering at the horizon": STEERING,
-                  "diverged": "#6a3d9a"}
+OUTCOME_COLORS = {
+    "converged": "#1b7837",
+    "failed": FAILED,
+    "still steering at the horizon": STEERING,
+    "diverged": "#6a3d9a",
+}
 
 
 def outcome_category(g: pd.DataFrame) -> pd.Series:
     """The ``value="status"`` category of each cell (a key of :data:`OUTCOME_COLORS`, or NaN
     for a cell that is not admissible / never switched)."""
-    cat = np.select([~g["admissible"].astype(bool), g["converged"].astype(bool),
-                     g["status"].eq("diverged"), g["outcome"].eq("still_steering")],
-                    ["", "converged", "diverged", "still steering at the horizon"], "failed")
+    cat = np.select(
+        [
+            ~g["admissible"].astype(bool),
+            g["converged"].astype(bool),
+            g["status"].eq("diverged"),
+            g["outcome"].eq("still_steering"),
+        ],
+        ["", "converged", "diverged", "still steering at the horizon"],
+        "failed",
+    )
     return pd.Series(np.where(cat == "", None, cat), index=g.index, dtype=object)
 
 
@@ -461,8 +579,10 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
             fig.colorbar(im, ax=ax, label="steering cycles to convergence")
             _solid(ax, g, x, y, g["outcome"].eq("failed"), FAILED)
             _solid(ax, g, x, y, g["outcome"].eq("still_steering"), STEERING)
-            handles += [Patch(color=FAILED, label="failed"),
-                        Patch(color=STEERING, label=f"still steering at {g['t_final'].iloc[0]:g} s")]
+            handles += [
+                Patch(color=FAILED, label="failed"),
+                Patch(color=STEERING, label=f"still steering at {g['t_final'].iloc[0]:g} s"),
+            ]
         elif value == "log10_error":
             err = np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12))
             im = _mesh(ax, g, x, y, np.where(adm, err, np.nan), cmap="magma_r")
@@ -471,8 +591,9 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
             names = list(OUTCOME_COLORS)
             cat = outcome_category(g)
             code = cat.map({s: k for k, s in enumerate(names)}).to_numpy(float)
-            _mesh(ax, g, x, y, code, cmap=ListedColormap(list(OUTCOME_COLORS.values())),
-                  vmin=-0.5, vmax=len(names) - 0.5)
+            _mesh(
+                ax, g, x, y, code, cmap=ListedColormap(list(OUTCOME_COLORS.values())), vmin=-0.5, vmax=len(names) - 0.5
+            )
             counts = cat.value_counts()
             handles += [Patch(color=c, label=f"{s} ({int(counts.get(s, 0))})") for s, c in OUTCOME_COLORS.items()]
         if pl:
@@ -483,9 +604,11 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
                 ax.axvline(e, color="0.3", lw=0.8, ls=":")
             ax.axvline(q2d, color="tab:blue", lw=1.6, ls="--")
             ax.axhline(0, color="0.3", lw=0.6)
-            handles += [plt.Line2D([], [], color="k", lw=1.3, label="S_b (eq. 45)"),
-                        plt.Line2D([], [], color="tab:blue", ls="--", label=f"q2d = {q2d:.4f}"),
-                        plt.Line2D([], [], color="0.3", ls=":", label="quadrant edges")]
+            handles += [
+                plt.Line2D([], [], color="k", lw=1.3, label="S_b (eq. 45)"),
+                plt.Line2D([], [], color="tab:blue", ls="--", label=f"q2d = {q2d:.4f}"),
+                plt.Line2D([], [], color="0.3", ls=":", label="quadrant edges"),
+            ]
             _unresolved_dots(ax, g, x, y, handles)
             ax.set_xlabel("PL angle at the switch q2^0 [rad]")
             ax.set_ylabel("PL velocity at the switch v0 [rad/s]")
@@ -500,24 +623,31 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
             if p in PAPER:  # the paper's printed initial angles (signs lost in the source)
                 q0p = PAPER[p]["q0"]
                 ax.plot(q0p[int(x[3:]) - 1], q0p[int(y[3:]) - 1], "*", color="w", mec="k", ms=12)
-                handles.append(plt.Line2D([], [], marker="*", color="w", mec="k", ls="", ms=10,
-                                          label="paper q0 (signs as printed)"))
+                handles.append(
+                    plt.Line2D(
+                        [], [], marker="*", color="w", mec="k", ls="", ms=10, label="paper q0 (signs as printed)"
+                    )
+                )
             ax.set_xlabel(f"initial angle {x} [rad]")
             ax.set_ylabel(f"initial angle {y} [rad]")
         sub = g[adm]
         frac = sub["converged"].mean() if len(sub) else float("nan")
-        ax.set_title(f"{_eta_label(e1, e2)}: {'admissible' if pl else 'switched'} {adm.mean():.1%} of the cells, "
-                     f"{frac:.1%} of them converged", fontsize=9)
-        ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3,
-                  frameon=False)
-    for ax in axes.flat[len(groups):]:
+        ax.set_title(
+            f"{_eta_label(e1, e2)}: {'admissible' if pl else 'switched'} {adm.mean():.1%} of the cells, "
+            f"{frac:.1%} of them converged",
+            fontsize=9,
+        )
+        ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, frameon=False)
+    for ax in axes.flat[len(groups) :]:
         ax.set_visible(False)
     if title is None:
         p = df["preset"].iloc[0] if "preset" in df else ""
-        title = (f"{p}: stage 2 from the ideal PVP start" if pl else f"{p}: full two-stage run") + \
-            f"\n(dt {df['dt'].iloc[0]:g} s, horizon {df['t_final'].iloc[0]:g} s, " \
-            f"converged = in tolerance from t_converged to the horizon, within " \
+        title = (
+            (f"{p}: stage 2 from the ideal PVP start" if pl else f"{p}: full two-stage run")
+            + f"\n(dt {df['dt'].iloc[0]:g} s, horizon {df['t_final'].iloc[0]:g} s, "
+            f"converged = in tolerance from t_converged to the horizon, within "
             f"{int(df['n_cycles_max'].iloc[0])} cycles)"
+        )
     fig.suptitle(title, fontsize=10)
     return fig
 
@@ -534,8 +664,10 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
     lims = {c: max(float(np.nanmax(np.abs(df[c]))), 0.02) for c in ("misfit_q", "misfit_v")}
     q2d = float(df["q2d"].iloc[0])
     for row, ((e1, e2, pc), g) in zip(axes, groups):
-        for ax, col, lab in ((row[0], "misfit_q", "(q2d - q2^1)/(q2d - q2^0) - eta1"),
-                             (row[1], "misfit_v", "v1/v0 - eta2")):
+        for ax, col, lab in (
+            (row[0], "misfit_q", "(q2d - q2^1)/(q2d - q2^0) - eta1"),
+            (row[1], "misfit_v", "v1/v0 - eta2"),
+        ):
             ax.set_facecolor(GREY)
             norm = SymLogNorm(linthresh=0.01, vmin=-lims[col], vmax=lims[col])
             im = _mesh(ax, g, "q20", "v0", g[col], cmap="RdBu_r", norm=norm)
@@ -545,11 +677,15 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
             ax.set_xlabel("q2^0 [rad]")
             ax.set_ylabel("v0 [rad/s]")
             med = g.loc[g["resolved"], col].abs().median()
-            ax.set_title(f"{_eta_label(e1, e2)}, period correction {'on' if pc else 'off'}: "
-                         f"median |misfit| {med:.3g}", fontsize=9)
+            ax.set_title(
+                f"{_eta_label(e1, e2)}, period correction {'on' if pc else 'off'}: median |misfit| {med:.3g}",
+                fontsize=9,
+            )
     if title is None:
-        title = (f"{df['preset'].iloc[0]}: one steering cycle vs eta1, eta2 (eqs. 27, 36, 41, 43; "
-                 f"dt {df['dt'].iloc[0]:g} s; dots: T < {MIN_STEPS_PER_CYCLE} dt)")
+        title = (
+            f"{df['preset'].iloc[0]}: one steering cycle vs eta1, eta2 (eqs. 27, 36, 41, 43; "
+            f"dt {df['dt'].iloc[0]:g} s; dots: T < {MIN_STEPS_PER_CYCLE} dt)"
+        )
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.18 * (title.count("\n") + 1)) / fig.get_figheight()))
     return fig

@@ -142,25 +142,45 @@ def _state_events(scn: Scenario, c: "Carry", t) -> "Carry":
     exit from the tolerance box (``t_converged`` is the start of the current stay)."""
     bad = _is_bad(c)
     inside = _at_target(scn, c.q, c.qd) & ~bad
-    return c._replace(diverged=bad, t1=_first(c.t1, C.s_a(scn.ctrl, c.q, c.qd, scn.q_d) & ~bad, t),
-                      t_first_entry=_first(c.t_first_entry, inside, t),
-                      t_converged=jnp.where(inside, _first(c.t_converged, inside, t), jnp.nan))
+    return c._replace(
+        diverged=bad,
+        t1=_first(c.t1, C.s_a(scn.ctrl, c.q, c.qd, scn.q_d) & ~bad, t),
+        t_first_entry=_first(c.t_first_entry, inside, t),
+        t_converged=jnp.where(inside, _first(c.t_converged, inside, t), jnp.nan),
+    )
 
 
 def _init(scn: Scenario) -> Carry:
     nan = jnp.full_like(scn.dt, jnp.nan)
     zero_i = jnp.zeros((), jnp.int32)
     st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt))
-    started = C.start_cycle(controller_arm(scn), scn.ctrl, st, jnp.zeros_like(scn.dt), scn.q0[-1],
-                            scn.qd0[-1], scn.q_d[-1], scn.dt)
+    started = C.start_cycle(
+        controller_arm(scn), scn.ctrl, st, jnp.zeros_like(scn.dt), scn.q0[-1], scn.qd0[-1], scn.q_d[-1], scn.dt
+    )
     steer = (scn.steer_start > 0) & C.s_b(scn.q0[-1], scn.qd0[-1], scn.q_d[-1])
     st = C.SteerState(*(jnp.where(steer, a, b) for a, b in zip(started, st)))
     t_sw = jnp.where(steer, 0.0, nan)
     m = scn.q0.shape[0] - 1
     zeros = jnp.zeros(m, scn.dt.dtype)
-    return Carry(scn.q0, scn.qd0, st, nan, t_sw, nan, nan, jnp.zeros_like(scn.dt), st.A, st.T,
-                 jnp.full(2, nan, scn.dt.dtype), jnp.zeros((), bool), zeros, zeros, zeros,
-                 jnp.zeros((m, m), scn.dt.dtype), mass_and_bias(controller_arm(scn), scn.q0, scn.qd0)[0][-1])
+    return Carry(
+        scn.q0,
+        scn.qd0,
+        st,
+        nan,
+        t_sw,
+        nan,
+        nan,
+        jnp.zeros_like(scn.dt),
+        st.A,
+        st.T,
+        jnp.full(2, nan, scn.dt.dtype),
+        jnp.zeros((), bool),
+        zeros,
+        zeros,
+        zeros,
+        jnp.zeros((m, m), scn.dt.dtype),
+        mass_and_bias(controller_arm(scn), scn.q0, scn.qd0)[0][-1],
+    )
 
 
 def _step(scn: Scenario, record: bool, token, c: Carry, k):
@@ -177,8 +197,21 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     # the observer compares the last step's change of velocity with what its law asked for
     v_end = jnp.stack(C.active_accel(cp, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2))
     m = v_end.shape[0]
-    d_hat = jnp.where(k > 0, C.observer_update(cp, c.steer, c.d_hat, [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
-                                               c.qd_prev, c.qd[:m], c.v_prev, v_end, dt), c.d_hat)
+    d_hat = jnp.where(
+        k > 0,
+        C.observer_update(
+            cp,
+            c.steer,
+            c.d_hat,
+            [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
+            c.qd_prev,
+            c.qd[:m],
+            c.v_prev,
+            v_end,
+            dt,
+        ),
+        c.d_hat,
+    )
     st = materialize(C.update_mode(controller_arm(scn), cp, c.steer, t, c.q, c.qd, scn.q_d, dt, c.Mp_prev), token)
     switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
     # End of the first cycle: the PL coasts (u = 0) for the part of the step past T.
@@ -191,14 +224,19 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
     q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, k1=(c.qd, qdd))
     new = ev._replace(
-        q=jnp.where(bad, c.q, q), qd=jnp.where(bad, c.qd, qd), steer=st,  # a diverged row is frozen
+        q=jnp.where(bad, c.q, q),
+        qd=jnp.where(bad, c.qd, qd),
+        steer=st,  # a diverged row is frozen
         t_switch=_first(c.t_switch, switched, t),
         max_abs_tau=jnp.maximum(c.max_abs_tau, jnp.where(bad, 0.0, jnp.max(jnp.abs(tau)))),
         A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
         T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
-        d_hat=d_hat, qd_prev=c.qd[:m], v_prev=jnp.stack(v),
-        S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]), Mp_prev=jnp.stack(M_ctrl[-1]),
+        d_hat=d_hat,
+        qd_prev=c.qd[:m],
+        v_prev=jnp.stack(v),
+        S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]),
+        Mp_prev=jnp.stack(M_ctrl[-1]),
     )
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
     return new, out
@@ -224,13 +262,24 @@ def metrics(scn: Scenario, c: Carry) -> dict:
     target_xy = endpoint(controller_arm(scn), scn.q_d)
     ep_err = jnp.linalg.norm(endpoint(scn.arm, c.q) - target_xy)
     status = jnp.select(
-        [c.diverged, ~jnp.isnan(c.t_converged), jnp.isnan(c.t_switch), c.steer.mode == C.STEER],
-        [4, 0, 1, 3], default=2)
-    return dict(t1=c.t1, t_switch=c.t_switch, n_cycles=c.steer.n_cycles, n_approach=c.steer.n_approach,
-                t_first_entry=c.t_first_entry, t_converged=c.t_converged, final_q_error=jnp.abs(err),
-                final_endpoint_error=ep_err, max_abs_tau=c.max_abs_tau,
-                A_first=c.A_first, T_first=c.T_first, q_pl_cycle1=c.pl_cycle1[0],
-                v_pl_cycle1=c.pl_cycle1[1], status=status)
+        [c.diverged, ~jnp.isnan(c.t_converged), jnp.isnan(c.t_switch), c.steer.mode == C.STEER], [4, 0, 1, 3], default=2
+    )
+    return dict(
+        t1=c.t1,
+        t_switch=c.t_switch,
+        n_cycles=c.steer.n_cycles,
+        n_approach=c.steer.n_approach,
+        t_first_entry=c.t_first_entry,
+        t_converged=c.t_converged,
+        final_q_error=jnp.abs(err),
+        final_endpoint_error=ep_err,
+        max_abs_tau=c.max_abs_tau,
+        A_first=c.A_first,
+        T_first=c.T_first,
+        q_pl_cycle1=c.pl_cycle1[0],
+        v_pl_cycle1=c.pl_cycle1[1],
+        status=status,
+    )
 
 
 @partial(jax.jit, static_argnames=("n_steps", "record"))
@@ -291,8 +340,10 @@ def n_steps_for(t_final: float, dt: float) -> int:
     n = int(round(t_final / dt))
     if abs(n * dt - t_final) > 1e-9 * max(t_final, 1.0):
         lo, hi = int(t_final // dt), int(t_final // dt) + 1
-        raise UserError(f"'t_final' = {t_final:g} s is not a whole number of steps of dt = {dt:g} s; "
-                        f"use {lo * dt:.10g} or {hi * dt:.10g}")
+        raise UserError(
+            f"'t_final' = {t_final:g} s is not a whole number of steps of dt = {dt:g} s; "
+            f"use {lo * dt:.10g} or {hi * dt:.10g}"
+        )
     return n
 
 
@@ -332,9 +383,21 @@ def control_params(m: int, profile: str = "paper", **given) -> C.ControlParams:
     return C.ControlParams(**{k: jnp.asarray(v) for k, v in resolve(m, profile, **given).items()})
 
 
-def make_scenario(arm: Arm, q0, q_d, *, qd0=None, arm_plant: Arm | None = None, dist=0.0,
-                  dist_t0=0.0, dt=1e-3, steer_start=False, dtype=None, profile="paper",
-                  **ctrl) -> Scenario:
+def make_scenario(
+    arm: Arm,
+    q0,
+    q_d,
+    *,
+    qd0=None,
+    arm_plant: Arm | None = None,
+    dist=0.0,
+    dist_t0=0.0,
+    dt=1e-3,
+    steer_start=False,
+    dtype=None,
+    profile="paper",
+    **ctrl,
+) -> Scenario:
     """Validated :class:`Scenario`; ``profile`` and ``ctrl`` as in :func:`control_params`.
 
     ``arm`` is the controller's model and, unless ``arm_plant`` is given, the plant too.
@@ -346,7 +409,8 @@ def make_scenario(arm: Arm, q0, q_d, *, qd0=None, arm_plant: Arm | None = None, 
     if int(plant.m.shape[-1]) != n:
         raise UserError(f"'arm_plant' has {plant.m.shape[-1]} links, expected {n}")
     scn = Scenario(
-        arm=plant, arm_ctrl=None if arm_plant is None else arm,
+        arm=plant,
+        arm_ctrl=None if arm_plant is None else arm,
         q0=jnp.asarray(_vector("q0", q0, n)),
         qd0=jnp.asarray(_vector("qd0", 0.0 if qd0 is None else qd0, n)),
         q_d=jnp.asarray(_vector("q_d", q_d, n)),
@@ -379,7 +443,8 @@ def simulate(scn: Scenario, t_final: float) -> SimResult:
     q_all = np.concatenate([q0, np.asarray(q)])
     traj = dict(
         t=np.arange(n_steps + 1) * float(scn.dt),
-        q=q_all, qd=np.concatenate([np.asarray(scn.qd0)[None], np.asarray(qd)]),
+        q=q_all,
+        qd=np.concatenate([np.asarray(scn.qd0)[None], np.asarray(qd)]),
         tau=np.concatenate([np.asarray(tau), np.asarray(tau)[-1:]]),
         mode=np.concatenate([np.asarray(mode), np.asarray(mode)[-1:]]),
         cycle=np.concatenate([np.asarray(cycle), np.asarray(cycle)[-1:]]),

@@ -145,6 +145,7 @@ class Conditions(NamedTuple):
 
 # --- parametrisation -------------------------------------------------------------------
 
+
 def softplus_inv(y):
     """Inverse of ``softplus`` for ``y > 0``."""
     y = np.asarray(y, float)
@@ -169,8 +170,10 @@ def init_raw(P, D, m: int, *, shared: bool, eta=None):
 
 def constrain(raw: dict, m: int) -> dict:
     """``P, D = softplus(raw)`` broadcast to (m,); ``eta1, eta2 = sigmoid(raw)`` if present."""
-    out = {"P": jnp.broadcast_to(jax.nn.softplus(raw["P"]), (m,)),
-           "D": jnp.broadcast_to(jax.nn.softplus(raw["D"]), (m,))}
+    out = {
+        "P": jnp.broadcast_to(jax.nn.softplus(raw["P"]), (m,)),
+        "D": jnp.broadcast_to(jax.nn.softplus(raw["D"]), (m,)),
+    }
     if "eta" in raw:
         eta = jax.nn.sigmoid(raw["eta"])
         out["eta1"], out["eta2"] = eta[0], eta[1]
@@ -182,6 +185,7 @@ def _with_params(cp: C.ControlParams, params: dict) -> C.ControlParams:
 
 
 # --- the two differentiable rollouts -----------------------------------------------------
+
 
 def _field(t, x, c_ctrl, c_plant, dist, cp, st, q_d, t_mid, w_v, stage1):
     """Closed loop with running costs: ``(qd, qdd, t |e|^2_w, |tau|^2)``.
@@ -209,8 +213,7 @@ def stage1_cost(cfg: LossConfig, prob: Problem, cp, q0, qd0, plant, dist):
 
     def body(x, k):
         t = k * dt
-        return rk4_step(_field, t, x, dt, c_ctrl, c_plant, dist, cp, None, prob.q_d, None,
-                        cfg.w_v, True), None
+        return rk4_step(_field, t, x, dt, c_ctrl, c_plant, dist, cp, None, prob.q_d, None, cfg.w_v, True), None
 
     x, _ = jax.lax.scan(jax.checkpoint(body), (q0, qd0, zero, zero), jnp.arange(n_steps))
     return x[2], x[3]
@@ -239,14 +242,14 @@ def stage2_cost(cfg: LossConfig, prob: Problem, cp, plant, dist, pl_q, pl_v):
         A = C.steering_amplitude(cp, N, T, q20s, v0s)
         T = jnp.where(valid, T, T_prev)
         A = jnp.where(valid, A, 0.0)
-        st = C.SteerState(jnp.asarray(C.STEER), jnp.zeros(()), T, A, jnp.asarray(1), jnp.asarray(0),
-                          v0s, jnp.zeros(()), jnp.ones(()))
+        st = C.SteerState(
+            jnp.asarray(C.STEER), jnp.zeros(()), T, A, jnp.asarray(1), jnp.asarray(0), v0s, jnp.zeros(()), jnp.ones(())
+        )
         h = T / cfg.n_sub
 
         def sub(x, k):
             t = k * h
-            return rk4_step(_field, t, x, h, c_ctrl, c_plant, dist, cp, st, q_d, t + h / 2,
-                            cfg.w_v, False), None
+            return rk4_step(_field, t, x, h, c_ctrl, c_plant, dist, cp, st, q_d, t + h / 2, cfg.w_v, False), None
 
         x, _ = jax.lax.scan(jax.checkpoint(sub), (q, qd, jnp.zeros(()), jnp.zeros(())), jnp.arange(cfg.n_sub))
         # past the target or moving away: the real controller would leave S_b and stop steering
@@ -284,13 +287,16 @@ def loss(raw: dict, cfg: LossConfig, prob: Problem, cond: Conditions):
 @partial(jax.jit, static_argnames=("cfg",))
 def loss_and_grad(raw, cfg: LossConfig, prob: Problem, cond: Conditions):
     """``((total, terms), d total / d raw)``, jitted."""
+
     def f(r):
         t = loss_terms(r, cfg, prob, cond)
         return t["total"], t
+
     return jax.value_and_grad(f, has_aux=True)(raw)
 
 
 # --- training conditions ------------------------------------------------------------------
+
 
 @dataclasses.dataclass(frozen=True)
 class Sampling:
@@ -338,7 +344,7 @@ def draw_conditions(case: dict, n: int, seed: int, stream: int, s: Sampling, sb_
     qd0[:, -1] += x[:, nj]
     e = (1 + x[:, nj + 1])[:, None]
     plant = scale_arm(Arm(*(np.tile(np.asarray(a), (n, 1)) for a in arm)), e, e, e, e)
-    dist = x[:, nj + 2:nj + 3] * disturbance_vector(nj, 1.0, s.dist_joints)
+    dist = x[:, nj + 2 : nj + 3] * disturbance_vector(nj, 1.0, s.dist_joints)
     # PL starts inside S_b (eq. 45) with the margin: between q2d and the entry edge, moving to q2d
     q2d = float(C.wrap(q_d[-1]))
     edge = np.pi / 2 if q2d >= 0 else -np.pi / 2
@@ -352,6 +358,7 @@ def draw_conditions(case: dict, n: int, seed: int, stream: int, s: Sampling, sb_
 
 
 # --- training -------------------------------------------------------------------------------
+
 
 @dataclasses.dataclass
 class TuneResult:
@@ -383,16 +390,21 @@ class TuneResult:
 
     def toml(self) -> str:
         """The ``[base]`` table that ``pmlum simulate --params`` reads."""
+
         def num(x):
             return repr(float(x))
 
         def vec(v):
             return num(v[0]) if self.shared else "[" + ", ".join(num(x) for x in v) + "]"
 
-        lines = [f"# pmlum tune --preset {self.preset} --case {self.case} (seed {self.seed}); "
-                 f"tuned with sb_margin = {self.options['sb_margin']}, link_m_feedback = "
-                 f"{str(self.options['link_m_feedback']).lower()} (not set here)",
-                 "[base]", f"P = {vec(self.params['P'])}", f"D = {vec(self.params['D'])}"]
+        lines = [
+            f"# pmlum tune --preset {self.preset} --case {self.case} (seed {self.seed}); "
+            f"tuned with sb_margin = {self.options['sb_margin']}, link_m_feedback = "
+            f"{str(self.options['link_m_feedback']).lower()} (not set here)",
+            "[base]",
+            f"P = {vec(self.params['P'])}",
+            f"D = {vec(self.params['D'])}",
+        ]
         if self.tune_eta:
             lines += [f"eta1 = {num(self.params['eta1'])}", f"eta2 = {num(self.params['eta2'])}"]
         return "\n".join(lines) + "\n"
@@ -417,8 +429,9 @@ class TuneResult:
                 v = np.concatenate([v, np.asarray(self.params[k], float).reshape((1,) + v.shape[1:])])
             cols = [v] if v.ndim == 1 else ([v[:, 0]] if self.shared else list(v.T))
             for i, y in enumerate(cols):
-                (line,) = bx.plot(it, y, ls="--" if k.startswith("eta") else "-",
-                                  label=k if len(cols) == 1 else f"{k}{i + 1}")
+                (line,) = bx.plot(
+                    it, y, ls="--" if k.startswith("eta") else "-", label=k if len(cols) == 1 else f"{k}{i + 1}"
+                )
                 if last:
                     bx.plot(it[-1], y[-1], "o", color=line.get_color(), ms=5)
         bx.set_xlabel("Adam iteration")
@@ -436,9 +449,11 @@ class TuneResult:
             ax.semilogy(it[-1], hist[-1], "ko", ms=6, label=f"tuned.toml: {hist[-1]:.4g}")
         ax.set_xlabel("Adam iteration (last point: after the final update)")
         ax.set_ylabel("training loss (batch mean)")
-        ax.set_title(f"pmlum tune {self.preset} case {self.case}: "
-                     f"{'shared' if self.shared else 'per-joint'} gains"
-                     f"{' + eta' if self.tune_eta else ''}, batch {self.options['batch']}")
+        ax.set_title(
+            f"pmlum tune {self.preset} case {self.case}: "
+            f"{'shared' if self.shared else 'per-joint'} gains"
+            f"{' + eta' if self.tune_eta else ''}, batch {self.options['batch']}"
+        )
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
@@ -463,15 +478,31 @@ def setup(preset="AAP1", case="A", *, sb_margin=0.3, link_m_feedback=True, eta=(
     """The paper case dict and the :class:`Problem` of the controller's nominal model."""
     c = paper_case(preset, case)
     m = len(c["q0"]) - 1
-    cp = control_params(m, P=c["P"], D=c["D"], eta1=eta[0], eta2=eta[1], sb_margin=sb_margin,
-                        link_m_feedback=link_m_feedback)
+    cp = control_params(
+        m, P=c["P"], D=c["D"], eta1=eta[0], eta2=eta[1], sb_margin=sb_margin, link_m_feedback=link_m_feedback
+    )
     return c, Problem(c["arm"], jnp.asarray(c["q_d"]), cp)
 
 
-def tune(preset="AAP1", case="A", *, iters=150, batch=16, seed=0, shared=True, tune_eta=False,
-         lr=0.5, lr_eta=0.05, cfg: LossConfig | None = None, sampling: Sampling | None = None,
-         sb_margin=0.3, link_m_feedback=True, eta=(0.5, 0.5), init=None,
-         progress=True) -> TuneResult:
+def tune(
+    preset="AAP1",
+    case="A",
+    *,
+    iters=150,
+    batch=16,
+    seed=0,
+    shared=True,
+    tune_eta=False,
+    lr=0.5,
+    lr_eta=0.05,
+    cfg: LossConfig | None = None,
+    sampling: Sampling | None = None,
+    sb_margin=0.3,
+    link_m_feedback=True,
+    eta=(0.5, 0.5),
+    init=None,
+    progress=True,
+) -> TuneResult:
     """Adam on the raw parameters from the paper's gains (or ``init = (P, D)``).
 
     Training conditions: ``batch`` draws of :func:`draw_conditions` from ``seed``. ``lr`` is
@@ -491,8 +522,9 @@ def tune(preset="AAP1", case="A", *, iters=150, batch=16, seed=0, shared=True, t
     P0, D0 = (c["P"], c["D"]) if init is None else init
     raw = init_raw(P0, D0, m, shared=shared, eta=eta if tune_eta else None)
     initial = _to_python(constrain(raw, m))
-    opt = optax.multi_transform({"gain": optax.adam(lr), "eta": optax.adam(lr_eta)},
-                                {k: "eta" if k == "eta" else "gain" for k in raw})
+    opt = optax.multi_transform(
+        {"gain": optax.adam(lr), "eta": optax.adam(lr_eta)}, {k: "eta" if k == "eta" else "gain" for k in raw}
+    )
     state = opt.init(raw)
 
     @jax.jit
@@ -519,14 +551,31 @@ def tune(preset="AAP1", case="A", *, iters=150, batch=16, seed=0, shared=True, t
     hist_all = hist + [float(final_val)]
     if not np.all(np.isfinite(hist_all)):
         raise ValueError("tuning diverged (non-finite loss); try a smaller --lr")
-    return TuneResult(params=_to_python(constrain(raw, m)), initial=initial, history=np.asarray(hist),
-                      terms={k: np.asarray(v) for k, v in terms_hist.items()},
-                      path={k: np.asarray(v) for k, v in path.items()},
-                      preset=c["meta"]["preset"], case=c["meta"]["case"], shared=shared,
-                      tune_eta=tune_eta, seed=seed, cfg=cfg, sampling=sampling,
-                      options=dict(sb_margin=sb_margin, link_m_feedback=link_m_feedback,
-                                   eta=tuple(eta), batch=batch, iters=iters, lr=lr, lr_eta=lr_eta),
-                      final_loss=float(final_val), final_terms={k: float(final_terms[k]) for k in terms_hist})
+    return TuneResult(
+        params=_to_python(constrain(raw, m)),
+        initial=initial,
+        history=np.asarray(hist),
+        terms={k: np.asarray(v) for k, v in terms_hist.items()},
+        path={k: np.asarray(v) for k, v in path.items()},
+        preset=c["meta"]["preset"],
+        case=c["meta"]["case"],
+        shared=shared,
+        tune_eta=tune_eta,
+        seed=seed,
+        cfg=cfg,
+        sampling=sampling,
+        options=dict(
+            sb_margin=sb_margin,
+            link_m_feedback=link_m_feedback,
+            eta=tuple(eta),
+            batch=batch,
+            iters=iters,
+            lr=lr,
+            lr_eta=lr_eta,
+        ),
+        final_loss=float(final_val),
+        final_terms={k: float(final_terms[k]) for k in terms_hist},
+    )
 
 
 def _to_python(p: dict) -> dict:
@@ -535,6 +584,7 @@ def _to_python(p: dict) -> dict:
 
 # --- comparison with the real hybrid controller -------------------------------------------
 
+
 def _scenarios(c: dict, cond: Conditions, P, D, eta, opts, dt):
     """Batched real-controller :class:`Scenario` of the conditions (PL starts not used).
 
@@ -542,9 +592,19 @@ def _scenarios(c: dict, cond: Conditions, P, D, eta, opts, dt):
     to the batch and the per-condition inputs (q0, qd0, plant, disturbance) put in.
     """
     B = cond.q0.shape[0]
-    one = make_scenario(c["arm"], np.asarray(c["q0"]), c["q_d"], arm_plant=c["arm"], P=P, D=D,
-                        eta1=eta[0], eta2=eta[1], sb_margin=opts["sb_margin"],
-                        link_m_feedback=opts["link_m_feedback"], dt=dt)
+    one = make_scenario(
+        c["arm"],
+        np.asarray(c["q0"]),
+        c["q_d"],
+        arm_plant=c["arm"],
+        P=P,
+        D=D,
+        eta1=eta[0],
+        eta2=eta[1],
+        sb_margin=opts["sb_margin"],
+        link_m_feedback=opts["link_m_feedback"],
+        dt=dt,
+    )
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), one)
     return batch._replace(q0=cond.q0, qd0=cond.qd0, arm=cond.plant, dist=cond.dist)
 
@@ -555,7 +615,7 @@ def evaluate(c, cond, settings, opts, t_final, dt) -> list[dict]:
     batch = jax.tree.map(lambda *x: jnp.concatenate(x), *per)
     met = jax.tree.map(np.asarray, rollout_batch(batch, n_steps_for(t_final, dt)))
     B = cond.q0.shape[0]
-    return [jax.tree.map(lambda x, i=i: x[i * B:(i + 1) * B], met) for i in range(len(settings))]
+    return [jax.tree.map(lambda x, i=i: x[i * B : (i + 1) * B], met) for i in range(len(settings))]
 
 
 def summarise(met: dict) -> dict:
@@ -566,11 +626,18 @@ def summarise(met: dict) -> dict:
     o = outcome_summary(df)
     counts = {s: o[f"status_{s}"] for s in STATUSES}
     lo, hi = o["success_95ci"]
-    return dict(n=o["n"], success_rate=o["success_rate"], success_95ci=f"[{lo:.2f}, {hi:.2f}]",
-                t_converged_median=o["t_converged_p50"], t_converged_p95=o["t_converged_p95"],
-                t1_median=o["t1_median"], t1_reached=o["t1_reached"],
-                endpoint_error_median=o["final_endpoint_error_p50"], max_abs_tau=o["max_abs_tau"],
-                statuses=", ".join(f"{k} {v}" for k, v in counts.items() if v))
+    return dict(
+        n=o["n"],
+        success_rate=o["success_rate"],
+        success_95ci=f"[{lo:.2f}, {hi:.2f}]",
+        t_converged_median=o["t_converged_p50"],
+        t_converged_p95=o["t_converged_p95"],
+        t1_median=o["t1_median"],
+        t1_reached=o["t1_reached"],
+        endpoint_error_median=o["final_endpoint_error_p50"],
+        max_abs_tau=o["max_abs_tau"],
+        statuses=", ".join(f"{k} {v}" for k, v in counts.items() if v),
+    )
 
 
 def paired_vs(ok, ok_ref) -> dict:
@@ -583,8 +650,7 @@ def paired_vs(ok, ok_ref) -> dict:
     return dict(only_this=gain, only_paper=loss_, mcnemar_p=float(p))
 
 
-def grid_search(c, cond, opts, *, n=4, t_final=300.0, dt=0.01, P_range=(0.5, 8.0),
-                D_range=(0.7, 3.5)):
+def grid_search(c, cond, opts, *, n=4, t_final=300.0, dt=0.01, P_range=(0.5, 8.0), D_range=(0.7, 3.5)):
     """Best shared (P, D) on a log-spaced ``n x n`` grid around the paper's gains.
 
     Evaluated with the real hybrid rollout on the training conditions; best by success rate,
@@ -597,11 +663,13 @@ def grid_search(c, cond, opts, *, n=4, t_final=300.0, dt=0.01, P_range=(0.5, 8.0
     grid = [(P, D) for P in Ps for D in Ds]
     mets = evaluate(c, cond, [(P, D, opts["eta"]) for P, D in grid], opts, t_final, dt)
     rows = [dict(P=P, D=D, **summarise(mt)) for (P, D), mt in zip(grid, mets)]
-    if any(r["success_rate"] > 0 for r in rows):
-        key = lambda r: (-r["success_rate"], np.nan_to_num(r["t_converged_median"], nan=np.inf))  # noqa: E731
-    else:  # nothing converges: most rows reaching S_a, then the fastest stage 1
-        key = lambda r: (-r["t1_reached"], np.nan_to_num(r["t1_median"], nan=np.inf),  # noqa: E731
-                         r["endpoint_error_median"])
+    converging = any(r["success_rate"] > 0 for r in rows)
+
+    def key(r):  # the most converged rows, then the fastest; if none converge: S_a reached, then t1
+        if converging:
+            return (-r["success_rate"], np.nan_to_num(r["t_converged_median"], nan=np.inf))
+        return (-r["t1_reached"], np.nan_to_num(r["t1_median"], nan=np.inf), r["endpoint_error_median"])
+
     best = min(rows, key=key)
     return best["P"], best["D"], rows
 
@@ -618,23 +686,32 @@ def compare(res: TuneResult, *, n_eval=64, t_final=300.0, dt=0.01, grid_n=4, eva
     c, _ = setup(res.preset, res.case)
     opts = res.options
     m = len(c["q0"]) - 1
-    train = draw_conditions(c, opts["batch"], res.seed, 0, res.sampling,
-                            opts["sb_margin"])
+    train = draw_conditions(c, opts["batch"], res.seed, 0, res.sampling, opts["sb_margin"])
     seed_eval = res.seed if eval_seed is None else eval_seed
     held = draw_conditions(c, n_eval, seed_eval, 1, res.sampling, opts["sb_margin"])
     Pg, Dg, grid_rows = grid_search(c, train, opts, n=grid_n, t_final=t_final, dt=dt)
     eta_t = (res.params["eta1"], res.params["eta2"]) if res.tune_eta else opts["eta"]
-    settings = [("paper", np.full(m, c["P"]), np.full(m, c["D"]), opts["eta"]),
-                (f"grid best ({grid_n}x{grid_n})", np.full(m, Pg), np.full(m, Dg), opts["eta"]),
-                ("tuned", np.asarray(res.params["P"]), np.asarray(res.params["D"]), eta_t)]
+    settings = [
+        ("paper", np.full(m, c["P"]), np.full(m, c["D"]), opts["eta"]),
+        (f"grid best ({grid_n}x{grid_n})", np.full(m, Pg), np.full(m, Dg), opts["eta"]),
+        ("tuned", np.asarray(res.params["P"]), np.asarray(res.params["D"]), eta_t),
+    ]
     mets = evaluate(c, held, [s[1:] for s in settings], opts, t_final, dt)
     ok_paper = mets[0]["status"] == 0
     rows = []
     for (name, P, D, eta), mt in zip(settings, mets):
         ok = mt["status"] == 0
-        rows.append(dict(gains=name, P=" ".join(f"{x:.3g}" for x in P), D=" ".join(f"{x:.3g}" for x in D),
-                         eta1=float(eta[0]), eta2=float(eta[1]), **summarise(mt),
-                         **paired_vs(ok, ok_paper)))
+        rows.append(
+            dict(
+                gains=name,
+                P=" ".join(f"{x:.3g}" for x in P),
+                D=" ".join(f"{x:.3g}" for x in D),
+                eta1=float(eta[0]),
+                eta2=float(eta[1]),
+                **summarise(mt),
+                **paired_vs(ok, ok_paper),
+            )
+        )
     df = pd.DataFrame(rows)
     df.attrs.update(n_eval=n_eval, t_final=t_final, dt=dt, grid=grid_rows, eval_seed=seed_eval)
     res.comparison = df
@@ -647,16 +724,19 @@ def comparison_markdown(res: TuneResult) -> str:
     a, s, o = df.attrs, res.sampling, res.options
     g = math.isqrt(len(a["grid"]))
     dist = "the case's level" if s.dist_max is None else f"U(0, {s.dist_max}) N m"
-    cap = (f"**{res.preset} case {res.case}: stage-1 gains on {a['n_eval']} held-out conditions "
-           f"(seed [{a['eval_seed']}, 1])**, each row simulated with the real hybrid controller "
-           f"(`rollout_batch`, dt = {a['dt']} s, {a['t_final']} s) with sb_margin = {o['sb_margin']} "
-           f"and link_m_feedback = {o['link_m_feedback']}, e1 = e2 = 1e-4, tol 1e-3. Conditions: "
-           f"q0 = paper q0 + N(0, {s.q0_std}^2) rad, PL velocity + U(-{s.pl_vel}, {s.pl_vel}) rad/s, "
-           f"disturbance {dist} on {s.dist_joints} joints, every plant parameter scaled by 1 + "
-           f"U(-{s.model_error}, {s.model_error}) (one draw per condition). t_converged median / p95 are over the converged rows only; "
-           f"t1 median over the rows that reached S_a (fraction in t1_reached); max_abs_tau is the "
-           f"largest over all rows; only_this / only_paper count the held-out conditions that this "
-           f"setting / the paper's gains bring to convergence and the other does not (mcnemar_p: exact "
-           f"two-sided McNemar test on them). Grid: {g}x{g} shared (P, D), chosen on the "
-           f"{o['batch']} training conditions.")
+    cap = (
+        f"**{res.preset} case {res.case}: stage-1 gains on {a['n_eval']} held-out conditions "
+        f"(seed [{a['eval_seed']}, 1])**, each row simulated with the real hybrid controller "
+        f"(`rollout_batch`, dt = {a['dt']} s, {a['t_final']} s) with sb_margin = {o['sb_margin']} "
+        f"and link_m_feedback = {o['link_m_feedback']}, e1 = e2 = 1e-4, tol 1e-3. Conditions: "
+        f"q0 = paper q0 + N(0, {s.q0_std}^2) rad, PL velocity + U(-{s.pl_vel}, {s.pl_vel}) rad/s, "
+        f"disturbance {dist} on {s.dist_joints} joints, every plant parameter scaled by 1 + "
+        f"U(-{s.model_error}, {s.model_error}) (one draw per condition). t_converged median / p95 are "
+        f"over the converged rows only; "
+        f"t1 median over the rows that reached S_a (fraction in t1_reached); max_abs_tau is the "
+        f"largest over all rows; only_this / only_paper count the held-out conditions that this "
+        f"setting / the paper's gains bring to convergence and the other does not (mcnemar_p: exact "
+        f"two-sided McNemar test on them). Grid: {g}x{g} shared (P, D), chosen on the "
+        f"{o['batch']} training conditions."
+    )
     return cap + "\n\n" + df.to_markdown(index=False, floatfmt=".4g")

@@ -54,6 +54,7 @@ def test_paper_cases_quick(tmp_path):
         _image(tmp_path / "paper_cases" / name)
 
 
+@pytest.mark.slow  # ~20 s / ~7 s: the default run stays under ~3.5 min on 2 cores
 def test_monte_carlo_quick(tmp_path):
     from analysis import monte_carlo
 

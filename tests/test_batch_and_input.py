@@ -18,9 +18,21 @@ def test_batch_of_64_equals_64_single_runs():
     for i in range(64):
         q0 = QD + rng.normal(0, 0.3, 3)
         qd0 = [0.0, 0.0, rng.uniform(-0.1, 0.1)]
-        scns.append(pj.make_scenario(arm, q0, QD, qd0=qd0, P=rng.uniform(0.8, 3), D=rng.uniform(1, 3),
-                                     eta1=rng.uniform(0, 0.9), eta2=rng.uniform(0, 0.9),
-                                     sb_margin=0.3, link_m_feedback=bool(i % 2), dt=1e-2))
+        scns.append(
+            pj.make_scenario(
+                arm,
+                q0,
+                QD,
+                qd0=qd0,
+                P=rng.uniform(0.8, 3),
+                D=rng.uniform(1, 3),
+                eta1=rng.uniform(0, 0.9),
+                eta2=rng.uniform(0, 0.9),
+                sb_margin=0.3,
+                link_m_feedback=bool(i % 2),
+                dt=1e-2,
+            )
+        )
     n_steps = 3000
     batch = jax.tree.map(np.asarray, rollout_batch(stack(scns), n_steps))
     assert len(set(batch["status"].tolist())) > 1  # the batch exercises several outcomes
@@ -32,6 +44,7 @@ def test_batch_of_64_equals_64_single_runs():
 
 def test_float32_option_runs_in_single_precision():
     import jax.numpy as jnp
+
     scn = pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, dt=1e-2, dtype=jnp.float32)
     met, (q, *_rest) = rollout(scn, 1500, True)
     assert q.dtype == jnp.float32
@@ -39,23 +52,26 @@ def test_float32_option_runs_in_single_precision():
     assert np.isfinite(float(ref["t1"])) and abs(float(met["t1"]) - float(ref["t1"])) <= 0.05
 
 
-@pytest.mark.parametrize("call, field", [
-    (lambda: pj.preset("AAP9"), "AAP1, AAP2, AAAP1, AAAP2"),
-    (lambda: pj.Arm(m=[1, -1], L=[1, 1], l=[.5, .5], J=[.1, .1]), "'m'"),
-    (lambda: pj.Arm(m=[1, 1], L=[1, 0], l=[.5, .5], J=[.1, .1]), "'L'"),
-    (lambda: pj.Arm(m=[1, 1], L=[1, 1], l=[.5, .5], J=[.1, 0]), "'J'"),
-    (lambda: pj.Arm(m=[1, 1], L=[1, 1], l=[.5, 1.5], J=[.1, .1]), "'l'"),
-    (lambda: pj.Arm(m=[1, 1, 1], L=[1, 1], l=[.5, .5], J=[.1, .1]), "'L'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6], QD), "'q0'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, np.nan, 0.8], QD), "'q0'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, P=[1, 2, 3]), "'P'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, D=-1), "'D'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, eta1=1.0), "'eta1'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, eta2=-0.1), "'eta2'"),
-    (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, dt=0), "'dt'"),
-    (lambda: pj.paper_case("AAP1", "D"), "A, B, C"),
-    (lambda: pj.paper_case("AAP1", "C", dist_joints="some"), "'dist_joints'"),
-])
+@pytest.mark.parametrize(
+    "call, field",
+    [
+        (lambda: pj.preset("AAP9"), "AAP1, AAP2, AAAP1, AAAP2"),
+        (lambda: pj.Arm(m=[1, -1], L=[1, 1], l=[0.5, 0.5], J=[0.1, 0.1]), "'m'"),
+        (lambda: pj.Arm(m=[1, 1], L=[1, 0], l=[0.5, 0.5], J=[0.1, 0.1]), "'L'"),
+        (lambda: pj.Arm(m=[1, 1], L=[1, 1], l=[0.5, 0.5], J=[0.1, 0]), "'J'"),
+        (lambda: pj.Arm(m=[1, 1], L=[1, 1], l=[0.5, 1.5], J=[0.1, 0.1]), "'l'"),
+        (lambda: pj.Arm(m=[1, 1, 1], L=[1, 1], l=[0.5, 0.5], J=[0.1, 0.1]), "'L'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6], QD), "'q0'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, np.nan, 0.8], QD), "'q0'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, P=[1, 2, 3]), "'P'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, D=-1), "'D'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, eta1=1.0), "'eta1'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, eta2=-0.1), "'eta2'"),
+        (lambda: pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, dt=0), "'dt'"),
+        (lambda: pj.paper_case("AAP1", "D"), "A, B, C"),
+        (lambda: pj.paper_case("AAP1", "C", dist_joints="some"), "'dist_joints'"),
+    ],
+)
 def test_bad_input_names_the_field(call, field):
     with pytest.raises(ValueError) as e:
         call()
@@ -67,8 +83,9 @@ def test_diverging_row_is_flagged_not_fatal():
     arm = pj.preset("AAP1")
     ok = pj.make_scenario(arm, [0.7, 0.6, 0.8], QD, dt=1e-2)
     # an absurd amplitude from the ideal PVP start on the singular edge spins the PL up
-    bad = pj.make_scenario(arm, [QD[0], QD[1], -np.pi / 2 - 1e-9], QD, qd0=[0, 0, -5.0],
-                           steer_start=True, dt=1e-2, eta2=0.0)
+    bad = pj.make_scenario(
+        arm, [QD[0], QD[1], -np.pi / 2 - 1e-9], QD, qd0=[0, 0, -5.0], steer_start=True, dt=1e-2, eta2=0.0
+    )
     met = jax.tree.map(np.asarray, rollout_batch(stack([ok, bad]), 2000))
     assert pj.simulation.STATUSES[met["status"][1]] == "diverged"
     assert pj.simulation.STATUSES[met["status"][0]] != "diverged"
@@ -83,8 +100,10 @@ def test_rollout_batch_pads_to_the_devices_and_unpads():
 
     arm = pj.preset("AAP1")
     rng = np.random.default_rng(5)
-    scns = [pj.make_scenario(arm, rng.uniform(0.3, 1.0, 3), [1.4290, -1.0792, -1.8458], dt=0.01,
-                             profile="robust") for _ in range(5)]
+    scns = [
+        pj.make_scenario(arm, rng.uniform(0.3, 1.0, 3), [1.4290, -1.0792, -1.8458], dt=0.01, profile="robust")
+        for _ in range(5)
+    ]
     met = rollout_batch(stack(scns), 300)
     assert met["t1"].shape == (5,) and len(jax.devices()) >= 1
     for i, s in enumerate(scns):
@@ -98,8 +117,12 @@ def test_a_sweep_compiles_once_per_shape():
     from pmlum_jax.simulation import _rollout_batch
     from pmlum_jax.sweep import run_sweep
 
-    definition = {"name": "traces", "preset": "AAP1", "run": {"dt": 0.02, "t_final": 2.0, "chunk_size": 4},
-                  "axes": {"q0_1": {"uniform": [0.4, 1.0]}, "eta1": {"values": [0.3, 0.5, 0.7]}}}
+    definition = {
+        "name": "traces",
+        "preset": "AAP1",
+        "run": {"dt": 0.02, "t_final": 2.0, "chunk_size": 4},
+        "axes": {"q0_1": {"uniform": [0.4, 1.0]}, "eta1": {"values": [0.3, 0.5, 0.7]}},
+    }
     definition["run"]["samples"] = 4  # 12 rows -> 3 chunks
     before = _rollout_batch._cache_size()
     df = run_sweep(definition, progress=False)

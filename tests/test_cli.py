@@ -9,14 +9,14 @@ import pytest
 from pmlum_jax.cli import main
 from pmlum_jax.paper import paper_table
 
-KEYS = ("t1", "t_switch", "n_cycles", "t_converged", "final_q_error", "final_endpoint_error",
-        "max_abs_tau", "status")
+KEYS = ("t1", "t_switch", "n_cycles", "t_converged", "final_q_error", "final_endpoint_error", "max_abs_tau", "status")
 
 
 def test_simulate_writes_summary_trajectory_and_figure(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["simulate", "--preset", "aap1", "--case", "B", "--t-final", "20", "--dt", "0.01",
-                 "--out", str(out)]) == 0
+    assert (
+        main(["simulate", "--preset", "aap1", "--case", "B", "--t-final", "20", "--dt", "0.01", "--out", str(out)]) == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert set(KEYS) <= set(summary) and summary["status"] == "not_switched"
     assert abs(summary["t1"] - 12.44) < 0.011  # the closed-form t1 of the paper's gains
@@ -29,8 +29,12 @@ def test_simulate_writes_summary_trajectory_and_figure(tmp_path, capsys):
 
 
 def test_simulate_bad_input_is_one_line_exit_2(tmp_path, capsys):
-    for argv, field in ([["--preset", "AAP9"], "AAP9"], [["--q0", "0.1 0.2"], "'q0'"],
-                        [["--eta", "0.5 1.2"], "'eta2'"], [["--target", "5 5"], "workspace"]):
+    for argv, field in (
+        [["--preset", "AAP9"], "AAP9"],
+        [["--q0", "0.1 0.2"], "'q0'"],
+        [["--eta", "0.5 1.2"], "'eta2'"],
+        [["--target", "5 5"], "workspace"],
+    ):
         assert main(["simulate", *argv, "--t-final", "1", "--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err
         assert field in err and err.count("\n") == 1

@@ -57,8 +57,12 @@ def test_steering_input_has_zero_first_and_second_integral():
 
 def one_cycle(eta2, q20, v0, eta1=0.5, dt=1e-3):
     arm = pj.preset("AAP1")
-    scns = [pj.make_scenario(arm, [QD_AAP1[0], QD_AAP1[1], q20], QD_AAP1, qd0=[0, 0, v0],
-                             steer_start=True, eta1=eta1, eta2=e, dt=dt) for e in eta2]
+    scns = [
+        pj.make_scenario(
+            arm, [QD_AAP1[0], QD_AAP1[1], q20], QD_AAP1, qd0=[0, 0, v0], steer_start=True, eta1=eta1, eta2=e, dt=dt
+        )
+        for e in eta2
+    ]
     m = jax.tree.map(np.asarray, rollout_batch(stack(scns), int(3.0 / dt)))
     N = float(pj.pvp_params(arm).N)
     A, T = m["A_first"], m["T_first"]
@@ -101,8 +105,15 @@ def test_hybrid_controller_steers_ideal_pvp_to_rest_and_holds():
     """From the ideal PVP start the cycles go on until the PL is at rest at q2d (stop_q,
     stop_v), then stop; the run stays in the tolerance box from t_converged to the horizon."""
     arm = pj.preset("AAP1")
-    scn = pj.make_scenario(arm, [QD_AAP1[0], QD_AAP1[1], -1.7], QD_AAP1, qd0=[0, 0, -0.05],
-                           steer_start=True, link_m_feedback=True, period_correction=True)
+    scn = pj.make_scenario(
+        arm,
+        [QD_AAP1[0], QD_AAP1[1], -1.7],
+        QD_AAP1,
+        qd0=[0, 0, -0.05],
+        steer_start=True,
+        link_m_feedback=True,
+        period_correction=True,
+    )
     res = pj.simulate(scn, 150.0)
     m, tr = res.metrics, res.trajectory
     assert m["t_switch"] == 0.0 and m["n_cycles"] > 3 and m["status"] == "converged"
@@ -111,6 +122,6 @@ def test_hybrid_controller_steers_ideal_pvp_to_rest_and_holds():
     assert np.all(err[k:] <= 1e-3) and np.all(np.abs(tr["qd"][k:]).max(axis=1) <= 1e-3)
     assert err[k - 1] > 1e-3 or np.abs(tr["qd"][k - 1]).max() > 1e-3  # the stay starts at k
     done = np.flatnonzero(tr["mode"] == C.DONE)
-    assert done.size and np.all(tr["mode"][done[0]:] == C.DONE)  # stopped once, never resumed
+    assert done.size and np.all(tr["mode"][done[0] :] == C.DONE)  # stopped once, never resumed
     j = done[0]
     assert abs(tr["q"][j, -1] - QD_AAP1[-1]) <= 1e-6 and abs(tr["qd"][j, -1]) <= 1e-6

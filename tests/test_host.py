@@ -4,8 +4,10 @@ import json
 import subprocess
 import sys
 
-CODE = ("import json, os; import pmlum_jax as pj; s = pj.host_settings(); "
-        "s['XLA_FLAGS'] = os.environ.get('XLA_FLAGS', ''); print(json.dumps(s))")
+CODE = (
+    "import json, os; import pmlum_jax as pj; s = pj.host_settings(); "
+    "s['XLA_FLAGS'] = os.environ.get('XLA_FLAGS', ''); print(json.dumps(s))"
+)
 
 
 def _settings(env):
@@ -14,8 +16,11 @@ def _settings(env):
 
 
 def test_import_applies_and_reports_the_settings():
-    env = {k: v for k, v in __import__("os").environ.items() if k not in ("XLA_FLAGS", "PMLUM_JAX_XLA_FLAGS",
-                                                                           "PMLUM_JAX_X64")}
+    env = {
+        k: v
+        for k, v in __import__("os").environ.items()
+        if k not in ("XLA_FLAGS", "PMLUM_JAX_XLA_FLAGS", "PMLUM_JAX_X64")
+    }
     s = _settings(env)
     assert s["jax_enable_x64"] and s["x64_enabled_by_pmlum_jax"]
     assert "--xla_force_host_platform_device_count" in s["XLA_FLAGS"]

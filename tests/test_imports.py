@@ -40,7 +40,7 @@ def imported_modules(source: str, package: str) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
-                base = ".".join(base[:len(base) - node.level + 1])
+                base = ".".join(base[: len(base) - node.level + 1])
                 module = f"{base}.{node.module}" if node.module else base
             else:
                 module = node.module
@@ -62,16 +62,28 @@ def _library_files():
 
 
 def test_the_checker_sees_every_form_of_importing_the_cli():
-    flagged = ["import pmlum_jax.cli", "import pmlum_jax.cli.sweep as s", "from pmlum_jax.cli import main",
-               "from pmlum_jax import cli", "from pmlum_jax.cli.simulate import add_case_options",
-               "from .cli import read_params", "from . import cli", "from .cli.tune import cmd_tune",
-               "def f():\n    from .cli import UserError, _new_out_dir\n"]
+    flagged = [
+        "import pmlum_jax.cli",
+        "import pmlum_jax.cli.sweep as s",
+        "from pmlum_jax.cli import main",
+        "from pmlum_jax import cli",
+        "from pmlum_jax.cli.simulate import add_case_options",
+        "from .cli import read_params",
+        "from . import cli",
+        "from .cli.tune import cmd_tune",
+        "def f():\n    from .cli import UserError, _new_out_dir\n",
+    ]
     for src in flagged:
         assert _imports_cli(imported_modules(src, "pmlum_jax")), src
     assert _imports_cli(imported_modules("from .. import cli", "pmlum_jax.sub"))
     assert _imports_cli(imported_modules("from ..cli import main", "pmlum_jax.sub"))
-    for src in ("from . import client", "from .climate import x", "import click", "from .sweep import cli_x",
-                "from .errors import UserError"):
+    for src in (
+        "from . import client",
+        "from .climate import x",
+        "import click",
+        "from .sweep import cli_x",
+        "from .errors import UserError",
+    ):
         assert not _imports_cli(imported_modules(src, "pmlum_jax")), src
     assert _imports_argparse(imported_modules("import argparse", "pmlum_jax"))
     assert _imports_argparse(imported_modules("from argparse import ArgumentParser", "pmlum_jax"))
@@ -81,14 +93,16 @@ def test_the_checker_sees_every_form_of_importing_the_cli():
 def test_no_library_module_imports_the_cli():
     files = [p for p in _library_files() if p not in ENTRY_POINTS]
     assert PKG / "sweep" / "run.py" in files and PKG / "__init__.py" in files
-    bad = [str(p.relative_to(PKG.parent)) for p in files
-           if _imports_cli(imported_modules(p.read_text(), _package(p)))]
+    bad = [str(p.relative_to(PKG.parent)) for p in files if _imports_cli(imported_modules(p.read_text(), _package(p)))]
     assert not bad, f"library modules importing pmlum_jax.cli: {bad}"
 
 
 def test_argparse_is_imported_only_under_cli():
-    bad = [str(p.relative_to(PKG.parent)) for p in _library_files()
-           if _imports_argparse(imported_modules(p.read_text(), _package(p)))]
+    bad = [
+        str(p.relative_to(PKG.parent))
+        for p in _library_files()
+        if _imports_argparse(imported_modules(p.read_text(), _package(p)))
+    ]
     assert not bad, f"argparse imported outside pmlum_jax/cli/: {bad}"
     assert any(_imports_argparse(imported_modules(p.read_text(), _package(p))) for p in CLI.glob("*.py"))
 

@@ -14,6 +14,7 @@ from pmlum_jax.model import pvp_mass_and_bias, solve_spd
 def lagrangian_dynamics(arm, q, qd, tau):
     """Independent reference: Euler-Lagrange equations by autodiff of the kinetic energy
     written from centre-of-mass positions, qdd = M^-1 (tau - (dM/dt qd - dT/dq))."""
+
     def com_positions(q):
         th = jnp.cumsum(q)
         s, c = jnp.sin(th), jnp.cos(th)
@@ -64,7 +65,9 @@ def test_rk4_conserves_kinetic_energy_when_unforced(aap1):
     for dt in (1e-3, 1e-2):
         qs, qds = odeint(f, (q0, qd0), dt, int(round(20 / dt)))
         E = jax.vmap(pj.kinetic_energy, (None, 0, 0))(aap1, qs, qds)
-        drift[dt] = float(jnp.max(jnp.abs(E - pj.kinetic_energy(aap1, q0, qd0)))) / float(pj.kinetic_energy(aap1, q0, qd0))
+        drift[dt] = float(jnp.max(jnp.abs(E - pj.kinetic_energy(aap1, q0, qd0)))) / float(
+            pj.kinetic_energy(aap1, q0, qd0)
+        )
     assert drift[1e-3] < 1e-10 and drift[1e-2] < 1e-6
     assert drift[1e-2] / drift[1e-3] > 1e3  # fourth order: 10^4 expected
 
@@ -84,13 +87,19 @@ def test_two_links_reduce_to_closed_form_pendubot():
         tau1 = (M[0, 0] - M[0, 1] * M[1, 0] / M[1, 1]) * u + H[0] - M[0, 1] * H[1] / M[1, 1]  # eq. 22
         qdd = pj.forward_dynamics(arm, q, qd, jnp.array([tau1, 0.0]))
         np.testing.assert_allclose(qdd[0], u, rtol=1e-10)
-        np.testing.assert_allclose(qdd[1], -p.N * jnp.sin(q[1]) * qd[0] ** 2 - (1 + p.N * jnp.cos(q[1])) * u, rtol=1e-10)
+        np.testing.assert_allclose(
+            qdd[1], -p.N * jnp.sin(q[1]) * qd[0] ** 2 - (1 + p.N * jnp.cos(q[1])) * u, rtol=1e-10
+        )
 
 
 def test_endpoint_reproduces_paper_targets():
     """docs/method.md §5: the paper's q_d of AAP1 and AAAP1 reach their stated targets."""
-    np.testing.assert_allclose(pj.endpoint(pj.preset("AAP1"), jnp.array([1.4290, -1.0792, -1.8458])), [0.4, 0.7], atol=1e-4)
-    np.testing.assert_allclose(pj.endpoint(pj.preset("aaap1"), jnp.array([2.4211, -0.8940, -1.9017, 0.5462])), [1.0, 1.5], atol=2e-4)
+    np.testing.assert_allclose(
+        pj.endpoint(pj.preset("AAP1"), jnp.array([1.4290, -1.0792, -1.8458])), [0.4, 0.7], atol=1e-4
+    )
+    np.testing.assert_allclose(
+        pj.endpoint(pj.preset("aaap1"), jnp.array([2.4211, -0.8940, -1.9017, 0.5462])), [1.0, 1.5], atol=2e-4
+    )
 
 
 def test_array_form_equals_the_unrolled_model():

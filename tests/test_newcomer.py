@@ -45,6 +45,7 @@ def test_summary_json_is_valid_and_records_the_resolved_settings(tmp_path, capsy
     assert s["q0"] == [0.7, 0.6, 0.8] and s["P"] == [1.01, 1.01] and s["t_final"] == 2.0
     assert s["A_max"] is None and s["link_m_feedback"] is False  # inf -> null; switches as booleans
     import pmlum_jax
+
     assert summary["pmlum_jax_version"] == pmlum_jax.__version__
 
 
@@ -76,8 +77,9 @@ def test_simulate_unwritable_out_fails_before_computing(tmp_path, capsys):
 def test_simulate_horizon_not_whole_steps_is_refused(tmp_path, capsys):
     assert main(["simulate", "--dt", "0.003", "--t-final", "1", "--out", str(tmp_path / "h")]) == 2
     line = first_err(capsys)
-    assert line == ("pmlum: error: '--t-final' = 1 s is not a whole number of steps of dt = 0.003 s; "
-                    "use 0.999 or 1.002")
+    assert line == (
+        "pmlum: error: '--t-final' = 1 s is not a whole number of steps of dt = 0.003 s; use 0.999 or 1.002"
+    )
     assert not (tmp_path / "h").exists()  # refused before anything was created
 
 
@@ -109,9 +111,13 @@ def test_sweep_ctrl_c_stops_cleanly_and_resumes(tmp_path):
 
     path = _sweep_file(tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "pmlum_jax", "sweep", str(path), "--out", str(out),
-                             "--no-progress"], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pmlum_jax", "sweep", str(path), "--out", str(out), "--no-progress"],
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "chunks").glob("chunk_*.parquet")):
         time.sleep(0.02)
@@ -148,10 +154,15 @@ def test_sweep_params_key_that_is_an_axis_warns(tmp_path, capsys):
     assert err == [f"pmlum: warning: --params: 'P' is an axis of {path}, the file's value is not used"]
 
 
+@pytest.mark.slow  # ~20 s / ~7 s: the default run stays under ~3.5 min on 2 cores
 def test_broken_pipe_exits_quietly(tmp_path):
     path = _sweep_file(tmp_path, n_rows=2)
-    proc = subprocess.Popen([sys.executable, "-m", "pmlum_jax", "sweep", str(path), "--dry-run"],
-                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pmlum_jax", "sweep", str(path), "--dry-run"],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     proc.stdout.close()  # the reader has gone, as with `| head`
     err = proc.stderr.read().decode()
     proc.stderr.close()
@@ -165,9 +176,16 @@ def test_broken_pipe_exits_quietly(tmp_path):
 def _fake_results(folder: Path, rows_done: int, rows: int, status: str):
     (folder / "chunks").mkdir(parents=True)
     k = np.arange(rows_done)
-    df = pd.DataFrame({"row": k, "seed": 0, "P": np.where(k % 2, 1.0, 2.0),
-                       "status": np.where(k % 5 == 0, "converged", "timeout"),
-                       "t_converged": np.where(k % 5 == 0, 50.0, np.nan), "final_endpoint_error": 1e-3})
+    df = pd.DataFrame(
+        {
+            "row": k,
+            "seed": 0,
+            "P": np.where(k % 2, 1.0, 2.0),
+            "status": np.where(k % 5 == 0, "converged", "timeout"),
+            "t_converged": np.where(k % 5 == 0, 50.0, np.nan),
+            "final_endpoint_error": 1e-3,
+        }
+    )
     df.to_parquet(folder / "chunks" / "chunk_000000.parquet", index=False)
     (folder / "manifest.json").write_text(json.dumps({"rows": rows, "status": status, "axes": ["P"]}))
 
@@ -201,22 +219,25 @@ def test_report_of_a_file_says_it_is_a_file(tmp_path, capsys):
 # ----------------------------------------------------------------------------- tune
 
 
-@pytest.mark.parametrize("argv, flag", [
-    (["--grid", "0"], "'--grid' must be an integer >= 1, got 0"),
-    (["--lr", "-1"], "'--lr' must be a finite number > 0, got -1"),
-    (["--lr-eta", "0"], "'--lr-eta' must be a finite number > 0, got 0"),
-    (["--iters", "0"], "'--iters' must be an integer >= 1, got 0"),
-    (["--batch", "0"], "'--batch' must be an integer >= 1, got 0"),
-    (["--eval-batch", "0"], "'--eval-batch' must be an integer >= 1, got 0"),
-    (["--substeps", "7"], "'--substeps' must be even"),
-    (["--cycles", "0"], "'--cycles' must be an integer >= 1, got 0"),
-    (["--model-error", "1"], "'--model-error' must be in [0, 1)"),
-    (["--w-tau", "-1"], "'--w-tau' must be a finite number >= 0, got -1"),
-    (["--train-dt", "0.03"], "'--horizon' = 20 s is not a whole number of steps of dt = 0.03 s"),
-    (["--t-final", "1", "--eval-dt", "0.003"], "'--t-final' = 1 s is not a whole number of steps"),
-    (["--preset", "AAP9"], "'--preset' must be one of"),
-    (["--dist-joints", "some"], "'--dist-joints' must be all, active or passive"),
-])
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--grid", "0"], "'--grid' must be an integer >= 1, got 0"),
+        (["--lr", "-1"], "'--lr' must be a finite number > 0, got -1"),
+        (["--lr-eta", "0"], "'--lr-eta' must be a finite number > 0, got 0"),
+        (["--iters", "0"], "'--iters' must be an integer >= 1, got 0"),
+        (["--batch", "0"], "'--batch' must be an integer >= 1, got 0"),
+        (["--eval-batch", "0"], "'--eval-batch' must be an integer >= 1, got 0"),
+        (["--substeps", "7"], "'--substeps' must be even"),
+        (["--cycles", "0"], "'--cycles' must be an integer >= 1, got 0"),
+        (["--model-error", "1"], "'--model-error' must be in [0, 1)"),
+        (["--w-tau", "-1"], "'--w-tau' must be a finite number >= 0, got -1"),
+        (["--train-dt", "0.03"], "'--horizon' = 20 s is not a whole number of steps of dt = 0.03 s"),
+        (["--t-final", "1", "--eval-dt", "0.003"], "'--t-final' = 1 s is not a whole number of steps"),
+        (["--preset", "AAP9"], "'--preset' must be one of"),
+        (["--dist-joints", "some"], "'--dist-joints' must be all, active or passive"),
+    ],
+)
 def test_tune_flags_are_checked_before_computing(tmp_path, capsys, argv, flag):
     assert main(["tune", *argv, "--out", str(tmp_path / "t")]) == 2
     assert first_err(capsys).startswith("pmlum: error: " + flag)
@@ -245,8 +266,12 @@ def test_roa_out_resumes_the_same_command_and_refuses_another(tmp_path, capsys):
     capsys.readouterr()
     assert main([*base, "--n-cycles-max", "20"]) == 2
     line = first_err(capsys)
-    assert line.startswith(f"pmlum: error: '--out' {out} holds the results of a roa run with other arguments "
-                           "(n_cycles_max)") and "--overwrite" in line
+    assert (
+        line.startswith(
+            f"pmlum: error: '--out' {out} holds the results of a roa run with other arguments (n_cycles_max)"
+        )
+        and "--overwrite" in line
+    )
     assert main([*base, "--n-cycles-max", "20", "--overwrite"]) == 0
     assert not (out / "one_cycle.csv").exists()  # no stale map beside the new ones
     assert json.loads((out / "roa_args.json").read_text())["n_cycles_max"] == 20
@@ -267,9 +292,15 @@ def test_success_by_axis_scales_to_the_data_and_labels_units():
 
     rng = np.random.default_rng(0)
     n = 400
-    df = pd.DataFrame({"q0_3": rng.uniform(-1, 1, n), "dist": np.repeat([0.0, 0.002], n // 2),
-                       "status": np.where(rng.uniform(size=n) < 0.03, "converged", "timeout"),
-                       "t_converged": 1.0, "final_endpoint_error": 1e-3})
+    df = pd.DataFrame(
+        {
+            "q0_3": rng.uniform(-1, 1, n),
+            "dist": np.repeat([0.0, 0.002], n // 2),
+            "status": np.where(rng.uniform(size=n) < 0.03, "converged", "timeout"),
+            "t_converged": 1.0,
+            "final_endpoint_error": 1e-3,
+        }
+    )
     fig = plot_success_by_axis(df, ["q0_3", "dist"], bins=4)
     a = fig.axes[0]
     lo, hi = a.get_ylim()
@@ -286,12 +317,26 @@ def test_roa_status_map_colours_converged_cells_as_converged():
     n = q.size
     status = np.array(["steering_failed", "converged", "timeout", "diverged", "not_switched", "steering_failed"] * 2)
     converged = np.array([True, True, False, False, False, False] * 2)
-    df = pd.DataFrame({"q0_2": q.ravel(), "q0_3": v.ravel(), "eta1": 0.5, "eta2": 0.5, "status": status,
-                       "admissible": status != "not_switched", "converged": converged,
-                       "held": status == "converged", "resolved": True, "n_cycles": 3.0,
-                       "outcome": np.where(converged, "converged", np.where(status == "timeout", "still_steering",
-                                                                            "failed")),
-                       "q2d": -1.8, "preset": "X", "dt": 0.01, "t_final": 10.0, "n_cycles_max": 30})
+    df = pd.DataFrame(
+        {
+            "q0_2": q.ravel(),
+            "q0_3": v.ravel(),
+            "eta1": 0.5,
+            "eta2": 0.5,
+            "status": status,
+            "admissible": status != "not_switched",
+            "converged": converged,
+            "held": status == "converged",
+            "resolved": True,
+            "n_cycles": 3.0,
+            "outcome": np.where(converged, "converged", np.where(status == "timeout", "still_steering", "failed")),
+            "q2d": -1.8,
+            "preset": "X",
+            "dt": 0.01,
+            "t_final": 10.0,
+            "n_cycles_max": 30,
+        }
+    )
     df.loc[status == "not_switched", "outcome"] = "not_admissible"
     assert len(df) == n
     cat = roa.outcome_category(df)

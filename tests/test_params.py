@@ -51,8 +51,9 @@ def test_each_declaration_is_accepted_and_rejected_alike(p, tmp_path, capsys):
     good, bad = _good(p), _bad(p)
     cp = control_params(2, **{p.name: good})  # Python API
     assert np.allclose(np.asarray(getattr(cp, p.name)), float(good))
-    assert float(np.ravel(_sweep(tmp_path, p.name, good).base_scenario("AAP1", "A", "paper")[0].ctrl
-                          ._asdict()[p.name])[0]) == pytest.approx(float(good))  # sweep [base]
+    assert float(
+        np.ravel(_sweep(tmp_path, p.name, good).base_scenario("AAP1", "A", "paper")[0].ctrl._asdict()[p.name])[0]
+    ) == pytest.approx(float(good))  # sweep [base]
     if p.kind != "gains":
         assert len(_sweep(tmp_path, p.name, good, as_axis=True).rows) == 1  # sweep axis
     rc, err = _cli(capsys, p, good)  # CLI: accepted, then stopped by the unwritable --out only

@@ -33,8 +33,9 @@ def test_approach_brings_the_pl_into_s_b_and_it_converges(preset, start):
     assert m["status"] == "converged" and m["final_q_error"][-1] <= 1e-3
     # without the approach (the other remedies on) the same PL does not converge in 300 s: at
     # rest it never enters S_b, moving away it drifts the whole circle round first
-    m0 = _run(arm, q0, q_d, qd0, 30000, sb_margin=0.5, link_m_feedback=True, period_correction=True,
-              dob_tau=0.5, A_max=10.0)
+    m0 = _run(
+        arm, q0, q_d, qd0, 30000, sb_margin=0.5, link_m_feedback=True, period_correction=True, dob_tau=0.5, A_max=10.0
+    )
     assert m0["status"] != "converged" and m0["n_approach"] == 0
     if start == "at rest":
         assert m0["status"] == "not_switched"
@@ -93,16 +94,21 @@ def test_cli_bad_profile_and_contradiction_are_one_line_errors(capsys, tmp_path)
     assert rc == 2 and "--profile" in err[-1] and "paper" in err[-1] and "robust" in err[-1]
     rc, err = _cli_error(capsys, ["simulate", "--profile", "robust", "--no-approach", "--out", str(tmp_path / "x")])
     assert rc == 2 and len(err) == 1
-    assert err[0] == ("pmlum: error: 'approach' = false contradicts profile 'robust', which turns it on; "
-                      "use profile 'paper' to pick remedies one by one")
-    for base, expect in (('profile = "fast"', "'base.profile' unknown profile 'fast'; accepted: paper, robust"),
-                         ('profile = "robust"\nsettled = false', "'settled' = false contradicts profile 'robust'")):
+    assert err[0] == (
+        "pmlum: error: 'approach' = false contradicts profile 'robust', which turns it on; "
+        "use profile 'paper' to pick remedies one by one"
+    )
+    for base, expect in (
+        ('profile = "fast"', "'base.profile' unknown profile 'fast'; accepted: paper, robust"),
+        ('profile = "robust"\nsettled = false', "'settled' = false contradicts profile 'robust'"),
+    ):
         f = tmp_path / "s.toml"
         f.write_text(f'preset = "AAP1"\n[base]\n{base}\n[run]\nt_final = 1.0\n')
         rc, err = _cli_error(capsys, ["sweep", str(f), "--dry-run"])
         assert rc == 2 and len(err) == 1 and expect in err[0], err
-    f.write_text('preset = "AAP1"\n[base]\nprofile = "robust"\n[run]\nt_final = 1.0\n'
-                 '[axes.link_m_feedback]\nvalues = [0, 1]\n')
+    f.write_text(
+        'preset = "AAP1"\n[base]\nprofile = "robust"\n[run]\nt_final = 1.0\n[axes.link_m_feedback]\nvalues = [0, 1]\n'
+    )
     rc, err = _cli_error(capsys, ["sweep", str(f), "--dry-run"])
     assert rc == 2 and "'axes.link_m_feedback' = 0 contradicts profile 'robust'" in err[0]
 
@@ -110,9 +116,15 @@ def test_cli_bad_profile_and_contradiction_are_one_line_errors(capsys, tmp_path)
 def test_profile_is_a_categorical_sweep_axis():
     from pmlum_jax.sweep import run_sweep
 
-    df = run_sweep({"preset": "AAP1", "run": {"dt": 0.01, "t_final": 30.0, "chunk_size": 4},
-                    "axes": {"profile": {"values": ["paper", "robust"]}, "case": {"values": ["A", "C"]}},
-                    "base": {"dist_joints": "active"}}, progress=False)
+    df = run_sweep(
+        {
+            "preset": "AAP1",
+            "run": {"dt": 0.01, "t_final": 30.0, "chunk_size": 4},
+            "axes": {"profile": {"values": ["paper", "robust"]}, "case": {"values": ["A", "C"]}},
+            "base": {"dist_joints": "active"},
+        },
+        progress=False,
+    )
     assert sorted(zip(df["profile"], df["case"])) == [("paper", "A"), ("paper", "C"), ("robust", "A"), ("robust", "C")]
     c = df.set_index(["profile", "case"])
     assert np.isnan(c.loc[("paper", "C"), "t1"]) and np.isfinite(c.loc[("robust", "C"), "t1"])  # the observer

@@ -30,12 +30,21 @@ def synthetic(n_per=100):
         for i in range(n_per):
             ok = i < k
             status = "converged" if ok else ("timeout", "diverged", "not_switched")[i % 3]
-            rows.append(dict(dist=dist, P=[1.0, 2.0, 4.0, 8.0][i % 4], status=status,
-                             t1=5.0, t_switch=10.0 if ok else np.nan,
-                             t_converged=20.0 + i if ok else np.nan, n_cycles=i % 5,
-                             final_q_error_1=1e-4, final_q_error_2=1e-4,
-                             final_endpoint_error=10.0 ** -(1 + i % 5) if ok else 0.5,
-                             max_abs_tau=1.0))
+            rows.append(
+                dict(
+                    dist=dist,
+                    P=[1.0, 2.0, 4.0, 8.0][i % 4],
+                    status=status,
+                    t1=5.0,
+                    t_switch=10.0 if ok else np.nan,
+                    t_converged=20.0 + i if ok else np.nan,
+                    n_cycles=i % 5,
+                    final_q_error_1=1e-4,
+                    final_q_error_2=1e-4,
+                    final_endpoint_error=10.0 ** -(1 + i % 5) if ok else 0.5,
+                    max_abs_tau=1.0,
+                )
+            )
     df = pd.DataFrame(rows)
     df.insert(0, "row", np.arange(len(df)))
     return df
@@ -96,8 +105,11 @@ def test_status_counts_all_five():
     counts = dict(zip(t["status"], t["count"]))
     # failures cycle timeout, diverged, not_switched over i = 90..99 and 10..99
     fails = [("timeout", "diverged", "not_switched")[i % 3] for i in [*range(90, 100), *range(10, 100)]]
-    assert counts == {"converged": 100, "steering_failed": 0,
-                      **{s: fails.count(s) for s in ("timeout", "diverged", "not_switched")}}
+    assert counts == {
+        "converged": 100,
+        "steering_failed": 0,
+        **{s: fails.count(s) for s in ("timeout", "diverged", "not_switched")},
+    }
     assert t["fraction"].sum() == pytest.approx(1.0)
     e = status_counts(pd.DataFrame({"status": pd.Series(dtype=str)}))
     assert e["status"].tolist() == list(STATUSES) and e["count"].sum() == 0
@@ -105,8 +117,15 @@ def test_status_counts_all_five():
 
 def test_robustness_report_files(tmp_path):
     paths = robustness_report(synthetic(), ["dist", "P"], tmp_path / "rep")
-    names = {"success_by_dist.csv", "success_by_P.csv", "status_counts.csv", "success_by_axis.png",
-             "ecdfs.png", "status.png", "report.md"}
+    names = {
+        "success_by_dist.csv",
+        "success_by_P.csv",
+        "status_counts.csv",
+        "success_by_axis.png",
+        "ecdfs.png",
+        "status.png",
+        "report.md",
+    }
     assert set(paths) == names
     for name in names:
         assert paths[name].is_file() and paths[name].stat().st_size > 100, name
@@ -152,8 +171,10 @@ def test_cli_report(tmp_path, monkeypatch, capsys):
         import pmlum_jax.sweep  # noqa: F401  (the real loader when the sweep module exists)
     except ImportError:
         fake = types.ModuleType("pmlum_jax.sweep")
-        fake.load_results = lambda path: (pd.read_parquet(path / "chunks"),
-                                          json.loads((path / "manifest.json").read_text()))
+        fake.load_results = lambda path: (
+            pd.read_parquet(path / "chunks"),
+            json.loads((path / "manifest.json").read_text()),
+        )
         monkeypatch.setitem(sys.modules, "pmlum_jax.sweep", fake)
     assert cli.main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 0
     assert "200 trajectories, 100 converged" in capsys.readouterr().out

@@ -16,34 +16,46 @@ V_GRID = np.linspace(-0.2, 0.2, 7)
 
 def s_b_reference(q20, v0, q2d):
     """Eqs. 45a-d with explicit open quadrants Q1..Q4 of angles wrapped to (-pi, pi]."""
+
     def wrap(a):
         return PI - np.mod(PI - np.asarray(a, float), 2 * PI)
 
     def quadrant(a):
-        return np.select([(0 < a) & (a < PI / 2), (PI / 2 < a) & (a < PI),
-                          (-PI < a) & (a < -PI / 2), (-PI / 2 < a) & (a < 0)], [1, 2, 3, 4], 0)
+        return np.select(
+            [(0 < a) & (a < PI / 2), (PI / 2 < a) & (a < PI), (-PI < a) & (a < -PI / 2), (-PI / 2 < a) & (a < 0)],
+            [1, 2, 3, 4],
+            0,
+        )
 
     q, qd = wrap(q20), float(wrap(q2d))
     Qd = int(quadrant(qd))
-    toward = {1: (q > qd) & (v0 < 0), 2: (q < qd) & (v0 > 0),  # (a), (b)
-              3: (q > qd) & (v0 < 0), 4: (q < qd) & (v0 > 0)}[Qd]  # (c), (d)
+    toward = {
+        1: (q > qd) & (v0 < 0),
+        2: (q < qd) & (v0 > 0),  # (a), (b)
+        3: (q > qd) & (v0 < 0),
+        4: (q < qd) & (v0 > 0),
+    }[Qd]  # (c), (d)
     return (quadrant(q) == Qd) & toward
 
 
 @pytest.fixture(scope="module")
 def roa_frames():
     """A 12 x 7 ROA frame (every cell simulated, 2 steps) for a q2d in each quadrant and AAP1's."""
-    return {q2d: roa.roa_map("AAP1", Q_GRID, V_GRID, [(0.5, 0.5)], dt=0.01, t_final=0.02, q2d=q2d,
-                             cells="all", progress=False)
-            for q2d in (0.9, 2.3, -2.3, -0.7, -1.8458)}
+    return {
+        q2d: roa.roa_map(
+            "AAP1", Q_GRID, V_GRID, [(0.5, 0.5)], dt=0.01, t_final=0.02, q2d=q2d, cells="all", progress=False
+        )
+        for q2d in (0.9, 2.3, -2.3, -0.7, -1.8458)
+    }
 
 
 @pytest.fixture(scope="module")
 def one_cycle():
     """One cycle near AAP1's q2d: A grows as eta2 falls (eq. 43), with and without the correction."""
     etas = [(0.5, 0.999), (0.5, 0.99), (0.5, 0.9), (0.5, 0.5)]
-    return roa.one_cycle_map("AAP1", [-1.84, -1.83, -1.82], [-0.004, -0.002], etas, (False, True),
-                             dt=0.005, progress=False)
+    return roa.one_cycle_map(
+        "AAP1", [-1.84, -1.83, -1.82], [-0.004, -0.002], etas, (False, True), dt=0.005, progress=False
+    )
 
 
 def test_admissible_mask_is_eq45_cell_by_cell(roa_frames):
@@ -104,8 +116,9 @@ def test_one_cycle_ratios_approach_eta_as_amplitude_vanishes(one_cycle):
 
 def test_initial_angle_map_stage1_is_independent_of_the_pl_angle():
     """Stage 1 is linear in the active errors (eq. 16), so t1 does not depend on q0 of the PL."""
-    df = roa.initial_angle_map("AAP1", (2, 3), [0.3, 0.6], [-1.0, 0.8, 2.0], [(0.5, 0.5)], dt=0.02,
-                               t_final=12.0, progress=False)
+    df = roa.initial_angle_map(
+        "AAP1", (2, 3), [0.3, 0.6], [-1.0, 0.8, 2.0], [(0.5, 0.5)], dt=0.02, t_final=12.0, progress=False
+    )
     assert len(df) == 6
     np.testing.assert_array_equal(df["admissible"].to_numpy(), np.isfinite(df["t_switch"].to_numpy()))
     for _, g in df.groupby("q0_2"):
@@ -120,8 +133,12 @@ def _assert_image(path):
 
 def test_figures_are_written_and_not_blank(roa_frames, one_cycle, tmp_path):
     df = roa_frames[0.9]
-    figs = {"cycles": roa.plot_roa(df, 0.9), "error": roa.plot_roa(df, value="log10_error", zoom=True),
-            "status": roa.plot_roa(df, value="status"), "one_cycle": roa.plot_one_cycle(one_cycle[one_cycle["eta2"].isin([0.999, 0.5])])}
+    figs = {
+        "cycles": roa.plot_roa(df, 0.9),
+        "error": roa.plot_roa(df, value="log10_error", zoom=True),
+        "status": roa.plot_roa(df, value="status"),
+        "one_cycle": roa.plot_one_cycle(one_cycle[one_cycle["eta2"].isin([0.999, 0.5])]),
+    }
     for name, fig in figs.items():
         fig.savefig(tmp_path / f"{name}.png", dpi=80)
         _assert_image(tmp_path / f"{name}.png")
@@ -133,9 +150,33 @@ def test_figures_are_written_and_not_blank(roa_frames, one_cycle, tmp_path):
 @pytest.mark.slow
 def test_cli_writes_tables_figures_and_summary(tmp_path, capsys):
     out = tmp_path / "r"
-    rc = main(["roa", "--nq", "24", "--nv", "5", "--vmax", "0.1", "--q2d", "-2.3", "--eta", "0.5", "0.5",
-               "--eta", "0.7", "0.7", "--t-final", "40", "--dt", "0.02", "--one-cycle", "--out", str(out),
-               "--no-progress"])
+    rc = main(
+        [
+            "roa",
+            "--nq",
+            "24",
+            "--nv",
+            "5",
+            "--vmax",
+            "0.1",
+            "--q2d",
+            "-2.3",
+            "--eta",
+            "0.5",
+            "0.5",
+            "--eta",
+            "0.7",
+            "0.7",
+            "--t-final",
+            "40",
+            "--dt",
+            "0.02",
+            "--one-cycle",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     for name in ("roa.parquet", "roa.csv", "one_cycle.parquet", "one_cycle.csv", "summary.md"):
         assert (out / name).stat().st_size > 0

@@ -21,10 +21,15 @@ RUN = {"dt": 0.02, "t_final": 30.0, "chunk_size": 8}
 
 
 def grid_def(**extra):
-    d = {"name": "t", "seed": 3, "preset": "AAP1", "case": "A", "run": dict(RUN),
-         "base": {"sb_margin": 0.3, "link_m_feedback": True},
-         "axes": {"P": {"values": [1.0, 2.0]}, "D": {"linspace": [1.5, 2.5, 3]},
-                  "qd0_3": {"uniform": [-0.05, 0.05]}}}
+    d = {
+        "name": "t",
+        "seed": 3,
+        "preset": "AAP1",
+        "case": "A",
+        "run": dict(RUN),
+        "base": {"sb_margin": 0.3, "link_m_feedback": True},
+        "axes": {"P": {"values": [1.0, 2.0]}, "D": {"linspace": [1.5, 2.5, 3]}, "qd0_3": {"uniform": [-0.05, 0.05]}},
+    }
     d.update(extra)
     return d
 
@@ -36,18 +41,36 @@ def test_grid_and_random_rows_and_columns():
     assert sorted(rows.groupby(["P", "D"]).size().tolist()) == [2] * 6  # full product
     assert rows["qd0_3"].between(-0.05, 0.05).all() and rows["qd0_3"].nunique() == 12
     np.testing.assert_array_equal(build_rows(d)["qd0_3"], rows["qd0_3"])  # reproducible by seed
-    zipped = load_definition(grid_def(axes={"P": {"values": [1.0, 2.0], "zip": "g"},
-                                            "D": {"values": [1.5, 2.5], "zip": "g"}}))
+    zipped = load_definition(
+        grid_def(axes={"P": {"values": [1.0, 2.0], "zip": "g"}, "D": {"values": [1.5, 2.5], "zip": "g"}})
+    )
     assert build_rows(zipped)[["P", "D"]].values.tolist() == [[1.0, 1.5], [2.0, 2.5]]
-    normal = load_definition(grid_def(axes={"dist": {"normal": {"mean": 0, "std": 1e-3, "low": 0, "high": 2e-3}}},
-                                      run=dict(RUN, samples=200)))
+    normal = load_definition(
+        grid_def(
+            axes={"dist": {"normal": {"mean": 0, "std": 1e-3, "low": 0, "high": 2e-3}}}, run=dict(RUN, samples=200)
+        )
+    )
     assert build_rows(normal)["dist"].between(0, 2e-3).all()
 
     df = run_sweep(d, progress=False)
     assert len(df) == 12 and df["row"].tolist() == list(range(12))
-    expected = {"row", "seed", "P", "D", "qd0_3", "t1", "t_switch", "n_cycles", "t_converged",
-                "final_q_error_1", "final_q_error_2", "final_q_error_3", "final_endpoint_error",
-                "max_abs_tau", "status"}
+    expected = {
+        "row",
+        "seed",
+        "P",
+        "D",
+        "qd0_3",
+        "t1",
+        "t_switch",
+        "n_cycles",
+        "t_converged",
+        "final_q_error_1",
+        "final_q_error_2",
+        "final_q_error_3",
+        "final_endpoint_error",
+        "max_abs_tau",
+        "status",
+    }
     assert expected <= set(df.columns)
     assert set(df["status"]) <= set(STATUSES)
 
@@ -57,8 +80,17 @@ def test_sweep_rows_equal_single_runs_and_rerun_by_seed():
     df = run_sweep(d, progress=False)
     for i in (0, 4):
         r = df.iloc[i]
-        scn = pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, qd0=[0, 0, r["qd0_3"]],
-                               P=r["P"], D=r["D"], sb_margin=0.3, link_m_feedback=True, dt=RUN["dt"])
+        scn = pj.make_scenario(
+            pj.preset("AAP1"),
+            [0.7, 0.6, 0.8],
+            QD,
+            qd0=[0, 0, r["qd0_3"]],
+            P=r["P"],
+            D=r["D"],
+            sb_margin=0.3,
+            link_m_feedback=True,
+            dt=RUN["dt"],
+        )
         met = jax.tree.map(np.asarray, rollout(scn, int(RUN["t_final"] / RUN["dt"]))[0])
         for k in ("t1", "t_switch", "t_converged", "final_endpoint_error", "max_abs_tau"):
             np.testing.assert_array_equal(r[k], met[k], err_msg=k)
@@ -102,8 +134,12 @@ def test_kill_and_resume_equals_uninterrupted_run(tmp_path):
     full = run_sweep(str(path), tmp_path / "full", progress=False)
     out = tmp_path / "killed"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-m", "pmlum_jax.cli", "sweep", str(path), "--out", str(out),
-                             "--no-progress"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pmlum_jax.cli", "sweep", str(path), "--out", str(out), "--no-progress"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "chunks").glob("chunk_*.parquet"))) < 2:
         time.sleep(0.05)
@@ -131,22 +167,25 @@ def test_dask_local_cluster_gives_identical_frame(tmp_path):
     pd.testing.assert_frame_equal(local, dask)
 
 
-@pytest.mark.parametrize("patch, key", [
-    ({"etaa": 1}, "'etaa'"),
-    ({"run": {"dt": "fast"}}, "'run.dt'"),
-    ({"base": {"q0": [0.1, 0.2]}}, "'q0'"),
-    ({"axes": {"eta1": {"values": []}}}, "'axes.eta1.values'"),
-    ({"axes": {"eta1": {"values": [0.5, 1.5]}}}, "'axes.eta1'"),
-    ({"axes": {"P": {"uniform": [-1.0, -0.5]}}}, "'axes.P'"),
-    ({"axes": {"q0_9": {"values": [0.1]}}}, "'axes.q0_9'"),
-    ({"axes": {"eta1": {"value": [0.5]}}}, "'axes.eta1.value'"),
-    ({"preset": "AAP7"}, "'preset'"),
-    ({"run": 5}, "'run'"),
-    ({"run": {"t_final": float("inf")}}, "'run.t_final'"),
-    ({"axes": {"dist": {"normal": {"mean": 0, "std": "x"}}}}, "'axes.dist.normal'"),
-    ({"axes": {"A_max": {"values": [float("nan")]}}}, "'axes.A_max'"),
-    ({"base": {"dist_joints": 7}}, "'dist_joints'"),
-])
+@pytest.mark.parametrize(
+    "patch, key",
+    [
+        ({"etaa": 1}, "'etaa'"),
+        ({"run": {"dt": "fast"}}, "'run.dt'"),
+        ({"base": {"q0": [0.1, 0.2]}}, "'q0'"),
+        ({"axes": {"eta1": {"values": []}}}, "'axes.eta1.values'"),
+        ({"axes": {"eta1": {"values": [0.5, 1.5]}}}, "'axes.eta1'"),
+        ({"axes": {"P": {"uniform": [-1.0, -0.5]}}}, "'axes.P'"),
+        ({"axes": {"q0_9": {"values": [0.1]}}}, "'axes.q0_9'"),
+        ({"axes": {"eta1": {"value": [0.5]}}}, "'axes.eta1.value'"),
+        ({"preset": "AAP7"}, "'preset'"),
+        ({"run": 5}, "'run'"),
+        ({"run": {"t_final": float("inf")}}, "'run.t_final'"),
+        ({"axes": {"dist": {"normal": {"mean": 0, "std": "x"}}}}, "'axes.dist.normal'"),
+        ({"axes": {"A_max": {"values": [float("nan")]}}}, "'axes.A_max'"),
+        ({"base": {"dist_joints": 7}}, "'dist_joints'"),
+    ],
+)
 def test_bad_definitions_fail_before_compute_naming_the_key(patch, key):
     d = grid_def()
     d.update(patch)
@@ -158,18 +197,27 @@ def test_bad_definitions_fail_before_compute_naming_the_key(patch, key):
 def test_cli_bad_file_exits_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('preset = "AAP1"\n[axes.eta2]\nvalues = [0.2, 1.0]\n')
-    r = subprocess.run([sys.executable, "-m", "pmlum_jax.cli", "sweep", str(bad), "--dry-run"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "pmlum_jax.cli", "sweep", str(bad), "--dry-run"], capture_output=True, text=True
+    )
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "bad.toml" in r.stderr and "axes.eta2" in r.stderr
 
 
 def test_diverging_row_is_flagged_and_the_sweep_goes_on():
     # the ideal PVP start a hair inside the singular +-pi/2 edge with a fast PL: A is huge
-    d = load_definition({"name": "div", "preset": "AAP1", "run": dict(RUN, chunk_size=4),
-                         "base": {"q0": [1.4290, -1.0792, -1.5708], "steer_start": True, "eta2": 0.0},
-                         "axes": {"q0_3": {"values": [-np.pi / 2 - 1e-9, -1.7]},
-                                  "qd0_3": {"values": [-5.0, -0.05]}, }})
+    d = load_definition(
+        {
+            "name": "div",
+            "preset": "AAP1",
+            "run": dict(RUN, chunk_size=4),
+            "base": {"q0": [1.4290, -1.0792, -1.5708], "steer_start": True, "eta2": 0.0},
+            "axes": {
+                "q0_3": {"values": [-np.pi / 2 - 1e-9, -1.7]},
+                "qd0_3": {"values": [-5.0, -0.05]},
+            },
+        }
+    )
     df = run_sweep(d, progress=False)
     assert len(df) == 4
     assert (df["status"] == "diverged").any() and (df["status"] != "diverged").any()
@@ -179,6 +227,7 @@ def test_params_file_overrides_the_base(tmp_path):
     params = tmp_path / "tuned.toml"
     params.write_text("[base]\nP = 3.5\nD = 2.5\n")
     from pmlum_jax.sweep import read_params
+
     d = load_definition(grid_def(axes={"eta1": {"values": [0.5]}}), read_params(params))
     assert d.base["P"] == 3.5 and d.base["sb_margin"] == 0.3
     df = run_sweep(d, progress=False)

@@ -35,8 +35,9 @@ def test_grad_matches_central_differences(problem):
     flat, unravel = ravel_pytree(raw)
     g_flat = np.asarray(ravel_pytree(g)[0])
     eps = 1e-5
-    fd = np.array([(f(unravel(flat.at[i].add(eps))) - f(unravel(flat.at[i].add(-eps)))) / (2 * eps)
-                   for i in range(flat.size)])
+    fd = np.array(
+        [(f(unravel(flat.at[i].add(eps))) - f(unravel(flat.at[i].add(-eps)))) / (2 * eps) for i in range(flat.size)]
+    )
     assert np.all(np.abs(fd) > 1e-8)  # every parameter moves the loss
     err = np.linalg.norm(g_flat - fd) / np.linalg.norm(fd)
     assert err < 1e-4 and np.max(np.abs(g_flat - fd) / np.abs(fd)) < 1e-4, (g_flat, fd)
@@ -44,8 +45,19 @@ def test_grad_matches_central_differences(problem):
 
 @pytest.fixture(scope="module")
 def tuned():
-    res = T.tune("AAP1", "A", iters=6, batch=2, seed=3, shared=False, tune_eta=True, lr=0.05,
-                 cfg=CFG, sampling=SAMPLING, progress=False)
+    res = T.tune(
+        "AAP1",
+        "A",
+        iters=6,
+        batch=2,
+        seed=3,
+        shared=False,
+        tune_eta=True,
+        lr=0.05,
+        cfg=CFG,
+        sampling=SAMPLING,
+        progress=False,
+    )
     return res
 
 
@@ -55,8 +67,9 @@ def test_adam_lowers_the_training_loss(tuned, problem):
     assert h[-1] < h[0]
     # the final parameters are better than the initial ones on the training batch
     _, prob, cond = problem
-    raw = T.init_raw(tuned.params["P"], tuned.params["D"], 2, shared=False,
-                     eta=(tuned.params["eta1"], tuned.params["eta2"]))
+    raw = T.init_raw(
+        tuned.params["P"], tuned.params["D"], 2, shared=False, eta=(tuned.params["eta1"], tuned.params["eta2"])
+    )
     final = float(T.loss_and_grad(raw, CFG, prob, cond)[0][0])
     assert final < h[0]
     assert tuned.final_loss == pytest.approx(final, rel=1e-12)  # loss.png's last point: tuned.toml's loss
@@ -78,19 +91,42 @@ def test_outputs_load_and_simulate(tuned, tmp_path):
     np.testing.assert_array_equal(base["P"], tuned.params["P"])
     np.testing.assert_array_equal(base["D"], tuned.params["D"])
     assert base["eta1"] == tuned.params["eta1"]
-    rc = main(["simulate", "--params", str(tmp_path / "tune" / "tuned.toml"), "--t-final", "5",
-               "--dt", "0.01", "--out", str(tmp_path / "sim")])
+    rc = main(
+        [
+            "simulate",
+            "--params",
+            str(tmp_path / "tune" / "tuned.toml"),
+            "--t-final",
+            "5",
+            "--dt",
+            "0.01",
+            "--out",
+            str(tmp_path / "sim"),
+        ]
+    )
     assert rc == 0
     import json
+
     summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert summary["t_final"] == 5
 
 
 def test_shared_toml_is_scalar_and_bad_config_fails():
-    res = T.TuneResult(params={"P": [2.0, 2.0], "D": [3.0, 3.0]}, initial={}, history=np.ones(1),
-                       terms={}, path={}, preset="AAP1", case="A", shared=True, tune_eta=False,
-                       seed=0, cfg=CFG, sampling=SAMPLING,
-                       options=dict(sb_margin=0.3, link_m_feedback=True))
+    res = T.TuneResult(
+        params={"P": [2.0, 2.0], "D": [3.0, 3.0]},
+        initial={},
+        history=np.ones(1),
+        terms={},
+        path={},
+        preset="AAP1",
+        case="A",
+        shared=True,
+        tune_eta=False,
+        seed=0,
+        cfg=CFG,
+        sampling=SAMPLING,
+        options=dict(sb_margin=0.3, link_m_feedback=True),
+    )
     text = res.toml()
     assert "P = 2.0\n" in text and "eta1" not in text
     with pytest.raises(ValueError, match="n_sub"):

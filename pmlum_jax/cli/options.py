@@ -26,9 +26,12 @@ def add_control_options(p: argparse.ArgumentParser, skip=()):
     Gains take one value or one per active link; switches are ``--x`` / ``--no-x``.
     ``--eta 'eta1 eta2'`` is kept as a shorthand for ``--eta1``, ``--eta2``.
     """
-    p.add_argument("--profile", choices=PROFILES, default=None,
-                   help="paper (the literal method, default) or robust (every remedy on); "
-                        "flags below override its values")
+    p.add_argument(
+        "--profile",
+        choices=PROFILES,
+        default=None,
+        help="paper (the literal method, default) or robust (every remedy on); flags below override its values",
+    )
     for prm in CONTROL:
         if prm.name in skip:
             continue
@@ -37,8 +40,13 @@ def add_control_options(p: argparse.ArgumentParser, skip=()):
         if prm.kind == "switch":
             p.add_argument(prm.flag, dest=prm.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
-            p.add_argument(prm.flag, dest=prm.name, type=floats if prm.kind == "gains" else float, default=None,
-                           help=text.replace("%", "%%"))
+            p.add_argument(
+                prm.flag,
+                dest=prm.name,
+                type=floats if prm.kind == "gains" else float,
+                default=None,
+                help=text.replace("%", "%%"),
+            )
     if "eta1" not in skip:
         p.add_argument("--eta", type=floats, help="shorthand for '--eta1 X --eta2 Y': 'X Y'")
 

@@ -14,8 +14,10 @@ def cmd_report(a):
     """``pmlum report DIR [--out OUT]``: the robustness report of a sweep result folder."""
     src = Path(a.dir)
     if src.is_file():
-        raise UserError(f"'{src}' is a file, not a sweep result folder; pass the folder that "
-                        f"'pmlum sweep' wrote (its --out, default results/<name>)")
+        raise UserError(
+            f"'{src}' is a file, not a sweep result folder; pass the folder that "
+            f"'pmlum sweep' wrote (its --out, default results/<name>)"
+        )
     if not src.is_dir():
         raise UserError(f"sweep result folder '{src}' does not exist")
     if not any(src.rglob("*.parquet")):
@@ -25,11 +27,13 @@ def cmd_report(a):
     df, manifest = load_results(src)
     incomplete = completeness(df, manifest)
     if incomplete:
-        print(f"pmlum: warning: {incomplete}; the report covers the finished rows only "
-              f"(re-run the sweep command to finish it)", file=sys.stderr)
+        print(
+            f"pmlum: warning: {incomplete}; the report covers the finished rows only "
+            f"(re-run the sweep command to finish it)",
+            file=sys.stderr,
+        )
     axes = list(manifest.get("axes", []))
-    paths = robustness_report(df, axes, Path(a.out) if a.out else src / "report", bins=a.bins,
-                              incomplete=incomplete)
+    paths = robustness_report(df, axes, Path(a.out) if a.out else src / "report", bins=a.bins, incomplete=incomplete)
     if incomplete:
         print(incomplete)
     k = int(status_counts(df)["count"].iloc[0])
@@ -42,6 +46,10 @@ def register(sub):
     p = sub.add_parser("report", help="Monte Carlo robustness report of a sweep result folder")
     p.add_argument("dir", help="sweep result folder (parquet files and manifest)")
     p.add_argument("--out", help="output folder (default: DIR/report)")
-    p.add_argument("--bins", type=int, default=10,
-                   help="axes with more distinct values are binned into this many bins (default 10)")
+    p.add_argument(
+        "--bins",
+        type=int,
+        default=10,
+        help="axes with more distinct values are binned into this many bins (default 10)",
+    )
     p.set_defaults(func=cmd_report)

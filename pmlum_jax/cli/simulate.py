@@ -27,13 +27,17 @@ def add_case_options(p: argparse.ArgumentParser):
     p.add_argument("--q0-signs", type=floats, help="signs of the printed initial angles, e.g. '1 -1 1'")
     p.add_argument("--vel-sign", type=float, default=1.0, help="sign of case B's PL velocity (+1/-1)")
     p.add_argument("--dist", type=float, help="disturbance torque level [N m] (case C: 0.002)")
-    p.add_argument("--dist-joints", default="all",
-                   help="joints carrying the disturbance: all, active, passive, or '1,3' (1-based)")
+    p.add_argument(
+        "--dist-joints", default="all", help="joints carrying the disturbance: all, active, passive, or '1,3' (1-based)"
+    )
     p.add_argument("--t-final", type=float, default=150.0, help="horizon [s] (default 150)")
     p.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
     p.add_argument("--float32", action="store_true", help="single precision (default float64)")
-    p.add_argument("--params", help="TOML file with a [base] table of controller parameters "
-                   "(e.g. the output of 'pmlum tune'); flags given on the command line win")
+    p.add_argument(
+        "--params",
+        help="TOML file with a [base] table of controller parameters "
+        "(e.g. the output of 'pmlum tune'); flags given on the command line win",
+    )
 
 
 def case_from_args(a) -> tuple:
@@ -50,8 +54,7 @@ def case_from_args(a) -> tuple:
 
     ctrl = dict(read_params(a.params), **control_from_args(a)) if a.params else control_from_args(a)
     profile = ctrl.pop("profile", None) if a.profile is None else a.profile
-    c = paper_case(a.preset, a.case, q0_signs=a.q0_signs, vel_sign=a.vel_sign,
-                   dist_joints=_dist_joints(a.dist_joints))
+    c = paper_case(a.preset, a.case, q0_signs=a.q0_signs, vel_sign=a.vel_sign, dist_joints=_dist_joints(a.dist_joints))
     meta = c.pop("meta")
     n = len(c["q0"])
     if a.target is not None:
@@ -67,8 +70,16 @@ def case_from_args(a) -> tuple:
     arm = c.pop("arm")
     ctrl = {"P": c.pop("P"), "D": c.pop("D"), **ctrl}
     meta["profile"] = profile or "paper"
-    scn = make_scenario(arm, c.pop("q0"), c.pop("q_d"), **c, profile=meta["profile"], **ctrl, dt=a.dt,
-                        dtype=jnp.float32 if a.float32 else None)
+    scn = make_scenario(
+        arm,
+        c.pop("q0"),
+        c.pop("q_d"),
+        **c,
+        profile=meta["profile"],
+        **ctrl,
+        dt=a.dt,
+        dtype=jnp.float32 if a.float32 else None,
+    )
     meta["target"] = [float(x) for x in np.asarray(endpoint(arm, scn.q_d))]
     return scn, meta
 
@@ -100,20 +111,30 @@ def cmd_simulate(a):
     except UserError as e:
         raise UserError(str(e).replace("'t_final'", "'--t-final'").replace("'dt'", "'--dt'")) from None
     scn, meta = case_from_args(a)
-    out = prepare_out_dir(a.out if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}"),
-                          overwrite=a.overwrite)
+    out = prepare_out_dir(
+        a.out if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}"), overwrite=a.overwrite
+    )
     res = simulate(scn, a.t_final)
     m = res.metrics
     print(f"{meta['preset']} case {meta['case']}  (paper t1 = {meta['paper_t1']} s, q_d from {meta['q_d_source']})")
     _print_metrics(m)
-    summary = dict(m, preset=meta["preset"], case=meta["case"], paper_t1=meta["paper_t1"],
-                   q_d=np.asarray(scn.q_d), target=meta["target"], q_d_source=meta["q_d_source"],
-                   t_final=a.t_final, dt=a.dt, n_steps=n_steps,
-                   settings=_resolved_settings(a, scn, meta, n_steps),
-                   options={k: v for k, v in vars(a).items() if k != "func"},
-                   pmlum_jax_version=__version__,
-                   null_means="NaN (undefined, e.g. t_converged of a run that did not converge) or inf "
-                              "(A_max: no cap); JSON has neither")
+    summary = dict(
+        m,
+        preset=meta["preset"],
+        case=meta["case"],
+        paper_t1=meta["paper_t1"],
+        q_d=np.asarray(scn.q_d),
+        target=meta["target"],
+        q_d_source=meta["q_d_source"],
+        t_final=a.t_final,
+        dt=a.dt,
+        n_steps=n_steps,
+        settings=_resolved_settings(a, scn, meta, n_steps),
+        options={k: v for k, v in vars(a).items() if k != "func"},
+        pmlum_jax_version=__version__,
+        null_means="NaN (undefined, e.g. t_converged of a run that did not converge) or inf "
+        "(A_max: no cap); JSON has neither",
+    )
     write_json(summary, out / "summary.json")
     tr = res.trajectory
     cols = {"t": tr["t"], "mode": tr["mode"]}
@@ -122,12 +143,19 @@ def cmd_simulate(a):
             cols[f"{name}{i + 1}"] = tr[name][:, i]
     cols["x"], cols["y"] = tr["endpoint"][:, 0], tr["endpoint"][:, 1]
     pd.DataFrame(cols).to_parquet(out / "trajectory.parquet", index=False)
-    fig = plot_trajectory(tr, np.asarray(scn.q_d), meta["target"], m["t_switch"],
-                          title=f"{meta['preset']} case {meta['case']}"
-                                f"{' (' + meta['profile'] + ' profile)' if meta.get('profile') else ''}: "
-                                f"{m['status']}",
-                          t1=m["t1"], t_converged=m["t_converged"], tol_q=float(np.asarray(scn.ctrl.tol_q)),
-                          status=m["status"])
+    fig = plot_trajectory(
+        tr,
+        np.asarray(scn.q_d),
+        meta["target"],
+        m["t_switch"],
+        title=f"{meta['preset']} case {meta['case']}"
+        f"{' (' + meta['profile'] + ' profile)' if meta.get('profile') else ''}: "
+        f"{m['status']}",
+        t1=m["t1"],
+        t_converged=m["t_converged"],
+        tol_q=float(np.asarray(scn.ctrl.tol_q)),
+        status=m["status"],
+    )
     fig.savefig(out / "trajectory.png", dpi=110)
     import matplotlib.pyplot as plt
 
@@ -150,20 +178,37 @@ def _resolved_settings(a, scn, meta, n_steps) -> dict:
     profile = meta.get("profile") or getattr(a, "profile", None)
     if profile is not None:
         s["profile"] = profile
-    s.update(q0=np.asarray(scn.q0), qd0=np.asarray(scn.qd0), q_d=np.asarray(scn.q_d),
-             q_d_source=meta["q_d_source"], target=meta["target"], **ctrl,
-             dist=np.asarray(scn.dist), dist_t0=np.asarray(scn.dist_t0), dist_joints=a.dist_joints,
-             dt=a.dt, t_final=a.t_final, n_steps=n_steps, float32=bool(a.float32),
-             params_file=a.params, arm={k: np.asarray(v) for k, v in arm.items()},
-             pmlum_jax_version=__version__)
+    s.update(
+        q0=np.asarray(scn.q0),
+        qd0=np.asarray(scn.qd0),
+        q_d=np.asarray(scn.q_d),
+        q_d_source=meta["q_d_source"],
+        target=meta["target"],
+        **ctrl,
+        dist=np.asarray(scn.dist),
+        dist_t0=np.asarray(scn.dist_t0),
+        dist_joints=a.dist_joints,
+        dt=a.dt,
+        t_final=a.t_final,
+        n_steps=n_steps,
+        float32=bool(a.float32),
+        params_file=a.params,
+        arm={k: np.asarray(v) for k, v in arm.items()},
+        pmlum_jax_version=__version__,
+    )
     return s
 
 
 def cmd_paper(a):
     from ..paper import paper_table, table_markdown
 
-    df = paper_table(t_final=a.t_final, dt=a.dt, dist_joints=_dist_joints(a.dist_joints),
-                     profile=a.profile or "paper", **control_from_args(a))
+    df = paper_table(
+        t_final=a.t_final,
+        dt=a.dt,
+        dist_joints=_dist_joints(a.dist_joints),
+        profile=a.profile or "paper",
+        **control_from_args(a),
+    )
     out = Path(a.out) if a.out else new_out_dir("paper")
     out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / "paper_table.csv", index=False)
@@ -177,15 +222,19 @@ def register(sub):
     """Add ``pmlum simulate`` and ``pmlum paper`` to the ``pmlum`` subparsers."""
     s = sub.add_parser("simulate", help="run one paper case (with overrides), write summary, trajectory, figure")
     add_case_options(s)
-    s.add_argument("--out", help="output folder (default: a new folder under results/); "
-                   "a folder that holds files is refused unless --overwrite")
+    s.add_argument(
+        "--out",
+        help="output folder (default: a new folder under results/); "
+        "a folder that holds files is refused unless --overwrite",
+    )
     s.add_argument("--overwrite", action="store_true", help="replace the results in an existing --out folder")
     s.set_defaults(func=cmd_simulate)
     s = sub.add_parser("paper", help="run the paper's 12 cases and write the comparison table")
     s.add_argument("--t-final", type=float, default=150.0, help="horizon [s] (default 150)")
     s.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
     add_control_options(s, skip=("P", "D"))
-    s.add_argument("--dist-joints", default="all",
-                   help="joints carrying case C's torque: all, active, passive, or '1,3' (1-based)")
+    s.add_argument(
+        "--dist-joints", default="all", help="joints carrying case C's torque: all, active, passive, or '1,3' (1-based)"
+    )
     s.add_argument("--out", help="output folder (default: a new folder under results/)")
     s.set_defaults(func=cmd_paper)

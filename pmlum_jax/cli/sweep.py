@@ -20,8 +20,9 @@ def register(sub):
     p.add_argument("--executor", default="local", choices=("local", "dask"))
     p.add_argument("--scheduler", help="address of a dask.distributed scheduler (implies --executor dask)")
     p.add_argument("--overwrite", action="store_true", help="replace results of a different definition")
-    p.add_argument("--params", help="TOML file whose [base] table overrides the definition's "
-                   "(e.g. tuned.toml from 'pmlum tune')")
+    p.add_argument(
+        "--params", help="TOML file whose [base] table overrides the definition's (e.g. tuned.toml from 'pmlum tune')"
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_sweep)
 
@@ -32,9 +33,11 @@ def cmd_sweep(a):
     for key in params or ():
         shadow = [ax for ax in d.axes if ax == key or (key in ("P", "D") and ax.startswith(key + "_"))]
         if shadow:
-            print(f"pmlum: warning: --params: '{key}' is an axis of {a.file}"
-                  f"{' (' + ', '.join(shadow) + ')' if shadow != [key] else ''}, the file's value is not used",
-                  file=sys.stderr)
+            print(
+                f"pmlum: warning: --params: '{key}' is an axis of {a.file}"
+                f"{' (' + ', '.join(shadow) + ')' if shadow != [key] else ''}, the file's value is not used",
+                file=sys.stderr,
+            )
     if a.chunk_size is not None:
         if a.chunk_size < 1:
             raise UserError(f"'--chunk-size' must be >= 1, got {a.chunk_size}")
@@ -44,8 +47,9 @@ def cmd_sweep(a):
         return
     out = Path(a.out) if a.out else Path("results") / d.name
     try:
-        df = run_sweep(d, out, scheduler=a.scheduler, executor=a.executor, overwrite=a.overwrite,
-                       progress=not a.no_progress)
+        df = run_sweep(
+            d, out, scheduler=a.scheduler, executor=a.executor, overwrite=a.overwrite, progress=not a.no_progress
+        )
     except KeyboardInterrupt:
         raise KeyboardInterrupt(_interrupted(out)) from None
     print(summarize(df).to_markdown(index=False, floatfmt=".4g"))
@@ -56,6 +60,6 @@ def _interrupted(out: Path) -> str:
     """What an interrupted sweep left in ``out``, as the one line ``pmlum`` prints."""
     try:
         m = json.loads((out / "manifest.json").read_text())
-        return (f"{m['rows_done']} of {m['rows']} rows done; re-run the same command to resume")
+        return f"{m['rows_done']} of {m['rows']} rows done; re-run the same command to resume"
     except (OSError, ValueError, KeyError):
         return "re-run the same command to resume"

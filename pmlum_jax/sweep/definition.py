@@ -29,8 +29,19 @@ from ..simulation import n_steps_for
 
 TOP_KEYS = ("name", "seed", "preset", "arm", "case", "base", "run", "axes")
 RUN_KEYS = {"dt": 0.01, "t_final": 150.0, "chunk_size": 1024, "samples": 1, "float32": False}
-SCENARIO_KEYS = ("q0", "qd0", "q_d", "target", "ik_seed", "dist", "dist_joints", "dist_t0", "steer_start",
-                 "q0_signs", "vel_sign")
+SCENARIO_KEYS = (
+    "q0",
+    "qd0",
+    "q_d",
+    "target",
+    "ik_seed",
+    "dist",
+    "dist_joints",
+    "dist_t0",
+    "steer_start",
+    "q0_signs",
+    "vel_sign",
+)
 PARAM_KEYS = ("profile",) + tuple(p.name for p in CONTROL)  # the keys of a parameter file's [base]
 BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS
 CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
@@ -98,9 +109,15 @@ class SweepDefinition:
 
     def to_dict(self) -> dict:
         """The definition as plain data (the manifest's ``definition``)."""
-        d = {"name": self.name, "source": self.source, "seed": self.seed, "case": self.case,
-             "run": dataclasses.asdict(self.run), "base": dict(self.base),
-             "axes": {k: a.to_dict() for k, a in self.axes.items()}}
+        d = {
+            "name": self.name,
+            "source": self.source,
+            "seed": self.seed,
+            "case": self.case,
+            "run": dataclasses.asdict(self.run),
+            "base": dict(self.base),
+            "axes": {k: a.to_dict() for k, a in self.axes.items()},
+        }
         d.update({"preset": self.preset} if self.preset is not None else {"arm": self.arm})
         return d
 
@@ -133,10 +150,16 @@ class SweepDefinition:
 
 def axis_names(n: int) -> list[str]:
     m = n - 1
-    return (list(CATEGORICAL) + ["P", "D", "dist", "dist_t0", "model_error", "steer_start"]
-            + [f"model_error_{f}" for f in ARM_FIELDS] + list(SCALARS)
-            + [f"q0_{i}" for i in range(1, n + 1)] + [f"qd0_{i}" for i in range(1, n + 1)]
-            + [f"P_{i}" for i in range(1, m + 1)] + [f"D_{i}" for i in range(1, m + 1)])
+    return (
+        list(CATEGORICAL)
+        + ["P", "D", "dist", "dist_t0", "model_error", "steer_start"]
+        + [f"model_error_{f}" for f in ARM_FIELDS]
+        + list(SCALARS)
+        + [f"q0_{i}" for i in range(1, n + 1)]
+        + [f"qd0_{i}" for i in range(1, n + 1)]
+        + [f"P_{i}" for i in range(1, m + 1)]
+        + [f"D_{i}" for i in range(1, m + 1)]
+    )
 
 
 def load_definition(source, base=None) -> SweepDefinition:
@@ -204,7 +227,9 @@ def load_definition(source, base=None) -> SweepDefinition:
     try:
         n_steps_for(run["t_final"], run["dt"])
     except ValueError as e:
-        raise UserError(f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")) from None
+        raise UserError(
+            f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")
+        ) from None
     d["run"] = RunSettings(**run)
 
     base = raw.get("base", {})
@@ -225,8 +250,10 @@ def load_definition(source, base=None) -> SweepDefinition:
     axes = raw.get("axes", {})
     if not isinstance(axes, dict):
         fail("axes", "must be a table of tables, e.g. [axes.eta1]")
-    d["axes"] = {name: Axis(**dict(spec, values=tuple(spec.get("values", ()))))
-                 for name, spec in ((n, _check_axis(n, sp, fail)) for n, sp in axes.items())}
+    d["axes"] = {
+        name: Axis(**dict(spec, values=tuple(spec.get("values", ()))))
+        for name, spec in ((n, _check_axis(n, sp, fail)) for n, sp in axes.items())
+    }
     if "preset" in d["axes"]:
         if d["arm"] is not None:
             fail("axes.preset", "cannot vary with an explicit [arm]")
@@ -234,8 +261,7 @@ def load_definition(source, base=None) -> SweepDefinition:
     link_counts = {len(PRESETS[p]) if p else len(d["arm"]["m"]) for p in presets}
     for name in d["axes"]:
         if not all(name in axis_names(n) for n in link_counts):
-            fail(f"axes.{name}", f"is not a sweepable parameter; accepted: "
-                                 f"{', '.join(axis_names(min(link_counts)))}")
+            fail(f"axes.{name}", f"is not a sweepable parameter; accepted: {', '.join(axis_names(min(link_counts)))}")
     if "profile" in base:
         try:
             check_profile(base["profile"])
@@ -308,8 +334,13 @@ def _check_axis(name, spec, fail) -> dict:
             fail(f"{key}.values", f"must be numbers, got {v!r}")
         out = {"kind": "grid", "values": v if categorical else [float(x) for x in v]}
     elif kind == "linspace":
-        if (not isinstance(v, list) or len(v) != 3 or not isinstance(v[2], int) or v[2] < 1
-                or not all(isinstance(x, (int, float)) for x in v[:2])):
+        if (
+            not isinstance(v, list)
+            or len(v) != 3
+            or not isinstance(v[2], int)
+            or v[2] < 1
+            or not all(isinstance(x, (int, float)) for x in v[:2])
+        ):
             fail(f"{key}.linspace", f"must be [start, stop, count] with an integer count >= 1, got {v!r}")
         out = {"kind": "grid", "values": [float(x) for x in np.linspace(v[0], v[1], v[2])]}
     elif kind == "uniform":
@@ -317,8 +348,12 @@ def _check_axis(name, spec, fail) -> dict:
             fail(f"{key}.uniform", f"must be [low, high] with low < high, got {v!r}")
         out = {"kind": "uniform", "low": float(v[0]), "high": float(v[1])}
     else:
-        if (not isinstance(v, dict) or set(v) - {"mean", "std", "low", "high"} or not {"mean", "std"} <= set(v)
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())):
+        if (
+            not isinstance(v, dict)
+            or set(v) - {"mean", "std", "low", "high"}
+            or not {"mean", "std"} <= set(v)
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())
+        ):
             fail(f"{key}.normal", f"must be a table of numbers mean, std and optional low, high, got {v!r}")
         if v["std"] <= 0:
             fail(f"{key}.normal.std", f"must be > 0, got {v['std']}")

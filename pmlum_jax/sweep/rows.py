@@ -27,6 +27,7 @@ from .definition import ARM_FIELDS, CATEGORICAL, PARAM_KEYS, SWITCH_NAMES
 if TYPE_CHECKING:
     from .definition import SweepDefinition
 
+
 def build_rows(d: SweepDefinition) -> pd.DataFrame:
     """One row per trajectory: ``row`` and one column per axis.
 
@@ -44,8 +45,10 @@ def build_rows(d: SweepDefinition) -> pd.DataFrame:
     for label, names in groups.items():
         lengths = {len(grid[n].values) for n in names}
         if len(lengths) != 1:
-            raise UserError(f"{d.source}: axes zipped as '{label}' ({', '.join(names)}) "
-                            f"must have equal lengths, got {sorted(lengths)}")
+            raise UserError(
+                f"{d.source}: axes zipped as '{label}' ({', '.join(names)}) "
+                f"must have equal lengths, got {sorted(lengths)}"
+            )
         factors.append(names)
     cols = {}
     if factors:
@@ -65,8 +68,11 @@ def build_rows(d: SweepDefinition) -> pd.DataFrame:
         frame[name] = col if name in CATEGORICAL else col.astype(float)
     random_axes = [k for k, v in d.axes.items() if v.kind != "grid"]
     if random_axes:
-        draws = row_draws(jax.random.PRNGKey(d.seed), np.arange(n_rows),
-                          [(v.kind, v.low, v.high, v.mean, v.std) for v in d.axes.values() if v.kind != "grid"])
+        draws = row_draws(
+            jax.random.PRNGKey(d.seed),
+            np.arange(n_rows),
+            [(v.kind, v.low, v.high, v.mean, v.std) for v in d.axes.values() if v.kind != "grid"],
+        )
         for j, name in enumerate(random_axes):
             frame[name] = draws[:, j]
     frame["seed"] = np.full(n_rows, d.seed)
@@ -86,8 +92,13 @@ def make_base_scenario(d: SweepDefinition, preset_name, case: str, profile: str)
     base = d.base
     dist_joints = base.get("dist_joints", "all")
     if preset_name is not None and preset_name in PAPER:
-        kw = paper_case(preset_name, case, q0_signs=base.get("q0_signs"),
-                        vel_sign=base.get("vel_sign", 1.0), dist_joints=dist_joints)
+        kw = paper_case(
+            preset_name,
+            case,
+            q0_signs=base.get("q0_signs"),
+            vel_sign=base.get("vel_sign", 1.0),
+            dist_joints=dist_joints,
+        )
         kw.pop("meta")
         arm = kw.pop("arm")
     else:
@@ -154,7 +165,7 @@ def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
                 for f in ARM_FIELDS:
                     scale[f] = scale[f] * (1 + rows[name].to_numpy(float))[:, None]
             elif name.startswith("model_error_"):
-                f = name[len("model_error_"):]
+                f = name[len("model_error_") :]
                 scale[f] = scale[f] * (1 + rows[name].to_numpy(float))[:, None]
         plant = scale_arm(nominal, **scale)
         batch = batch._replace(arm=plant, arm_ctrl=nominal)
@@ -212,5 +223,5 @@ def plan_chunks(d: SweepDefinition, rows: pd.DataFrame) -> list[np.ndarray]:
     chunks = []
     for _, group in groups(d, rows):
         idx = group.index.to_numpy()
-        chunks += [idx[i:i + size] for i in range(0, len(idx), size)]
+        chunks += [idx[i : i + size] for i in range(0, len(idx), size)]
     return chunks

@@ -27,8 +27,20 @@ from ..stats import outcome_summary
 from .definition import SweepDefinition, load_definition
 from .rows import groups, plan_chunks, rows_scenario
 
-METRICS = ("t1", "t_switch", "n_cycles", "n_approach", "t_first_entry", "t_converged", "final_endpoint_error",
-           "max_abs_tau", "A_first", "T_first", "q_pl_cycle1", "v_pl_cycle1")
+METRICS = (
+    "t1",
+    "t_switch",
+    "n_cycles",
+    "n_approach",
+    "t_first_entry",
+    "t_converged",
+    "final_endpoint_error",
+    "max_abs_tau",
+    "A_first",
+    "T_first",
+    "q_pl_cycle1",
+    "v_pl_cycle1",
+)
 CALIBRATION_STEPS = 50  # steps of the dry run's timing of one chunk
 
 
@@ -72,8 +84,9 @@ def _versions() -> dict:
     return {p: md.version(p) for p in ("jax", "jaxlib", "numpy", "pandas", "pyarrow")} | {"pmlum_jax": __version__}
 
 
-def run_sweep(definition, out=None, *, chunk_size=None, scheduler=None, executor="local",
-              overwrite=False, progress=True) -> pd.DataFrame:
+def run_sweep(
+    definition, out=None, *, chunk_size=None, scheduler=None, executor="local", overwrite=False, progress=True
+) -> pd.DataFrame:
     """Run a sweep and return its results, one row per trajectory.
 
     definition: a TOML path, a dict or a :class:`SweepDefinition` (see :func:`load_definition`).
@@ -104,14 +117,26 @@ def run_sweep(definition, out=None, *, chunk_size=None, scheduler=None, executor
             old = json.loads(manifest_path.read_text())
             if old.get("hash") != h:
                 if not overwrite:
-                    raise UserError(f"{out} holds results of a different sweep definition "
-                                    f"(hash {old.get('hash')} != {h}); use --overwrite or another --out")
+                    raise UserError(
+                        f"{out} holds results of a different sweep definition "
+                        f"(hash {old.get('hash')} != {h}); use --overwrite or another --out"
+                    )
                 shutil.rmtree(out / "chunks", ignore_errors=True)
         (out / "chunks").mkdir(parents=True, exist_ok=True)
-        manifest = dict(definition=d.to_dict(), hash=h, versions=_versions(), seed=d.seed, rows=len(rows),
-                        chunks=len(chunks), chunk_size=d.run.chunk_size,
-                        axes=list(d.axes), devices=[str(x) for x in jax.devices()],
-                        executor=executor, status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        manifest = dict(
+            definition=d.to_dict(),
+            hash=h,
+            versions=_versions(),
+            seed=d.seed,
+            rows=len(rows),
+            chunks=len(chunks),
+            chunk_size=d.run.chunk_size,
+            axes=list(d.axes),
+            devices=[str(x) for x in jax.devices()],
+            executor=executor,
+            status="running",
+            started=time.strftime("%Y-%m-%dT%H:%M:%S"),
+        )
         _write_json(manifest, manifest_path)
         pending = [i for i in range(len(chunks)) if not _chunk_path(out, i).exists()]
     else:
@@ -138,15 +163,24 @@ def run_sweep(definition, out=None, *, chunk_size=None, scheduler=None, executor
             for tmp in (out / "chunks").glob(f".chunk_*.{os.getpid()}.tmp"):
                 tmp.unlink(missing_ok=True)
             rows_done = sum(len(c) for i, c in enumerate(chunks) if _chunk_path(out, i).exists())
-            manifest.update(status="interrupted", rows_done=rows_done, wall_s=round(time.time() - t_start, 3),
-                            interrupted=time.strftime("%Y-%m-%dT%H:%M:%S"))
+            manifest.update(
+                status="interrupted",
+                rows_done=rows_done,
+                wall_s=round(time.time() - t_start, 3),
+                interrupted=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            )
             _write_json(manifest, out / "manifest.json")
         raise
     bar.close()
     if out is None:
         return pd.concat([done[i] for i in sorted(done)], ignore_index=True)
-    manifest.update(status="complete", wall_s=round(time.time() - t_start, 3), rows_done=len(rows),
-                    rows_computed=len(rows) - skipped, rows_skipped=skipped)
+    manifest.update(
+        status="complete",
+        wall_s=round(time.time() - t_start, 3),
+        rows_done=len(rows),
+        rows_computed=len(rows) - skipped,
+        rows_skipped=skipped,
+    )
     _write_json(manifest, out / "manifest.json")
     return load_results(out)[0]
 
@@ -156,8 +190,9 @@ def _run_dask(d, rows, chunks, pending, scheduler, finish):
 
     cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=min(2, os.cpu_count() or 1), threads_per_worker=1,
-                               processes=True, dashboard_address=None)
+        cluster = LocalCluster(
+            n_workers=min(2, os.cpu_count() or 1), threads_per_worker=1, processes=True, dashboard_address=None
+        )
     with Client(scheduler if scheduler is not None else cluster) as client:
         futures = {client.submit(run_chunk, d, rows.loc[chunks[i]], pure=False): i for i in pending}
         for fut in as_completed(futures):
@@ -169,8 +204,9 @@ def _run_dask(d, rows, chunks, pending, scheduler, finish):
 def _progress(total, initial, enabled):
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, initial=initial, unit="row", unit_scale=True, disable=not enabled,
-                desc="sweep", smoothing=0.1)
+    return tqdm(
+        total=total, initial=initial, unit="row", unit_scale=True, disable=not enabled, desc="sweep", smoothing=0.1
+    )
 
 
 def load_results(path) -> tuple[pd.DataFrame, dict]:
@@ -227,7 +263,9 @@ def dry_run(d: SweepDefinition) -> str:
     rate = size * CALIBRATION_STEPS / times[1]
     compile_s = max(times[0] - times[1], 0.0)
     est = len(chunks) * size * n_steps / rate + compile_s * len(groups(d, rows))
-    return (f"{d.source}: {len(rows)} rows ({', '.join(d.axes) or 'no axes'}), "
-            f"{len(chunks)} chunks of <= {d.run.chunk_size}, {n_steps} steps of "
-            f"{d.run.dt} s each; estimated {est:.0f} s here (measured now: {rate:.2g} "
-            f"trajectory-steps/s over one chunk, compile {compile_s:.1f} s per link count)")
+    return (
+        f"{d.source}: {len(rows)} rows ({', '.join(d.axes) or 'no axes'}), "
+        f"{len(chunks)} chunks of <= {d.run.chunk_size}, {n_steps} steps of "
+        f"{d.run.dt} s each; estimated {est:.0f} s here (measured now: {rate:.2g} "
+        f"trajectory-steps/s over one chunk, compile {compile_s:.1f} s per link count)"
+    )
