@@ -101,7 +101,13 @@ def main(argv=None) -> dict:
     ft = failure_table(pvp)
     s_lit, s_rob = summarize_roa(lit), summarize_roa(rob)
     soc = summarize_one_cycle(oc)
-    for name, df in (("pvp", pvp), ("initial_angles_literal", lit), ("initial_angles_robust", rob), ("one_cycle", oc)):
+    tables = (
+        ("pvp_admissible", pvp[pvp["admissible"]]),
+        ("initial_angles_literal", lit),
+        ("initial_angles_robust", rob),
+        ("one_cycle", oc),
+    )  # pvp: the S_b cells, the others are not simulated
+    for name, df in tables:
         df.to_csv(fig_dir / f"{name}.csv", index=False)
     for name, df in (
         ("pvp_summary", summ),
@@ -259,7 +265,8 @@ def page(s, pvp, summ, ft, lit, rob, s_lit, s_rob, oc, soc, times) -> list[str]:
         "![one-cycle misfit](roa/one_cycle.png)",
         "",
         f"Map wall times: PVP map {times['pvp']:.0f} s, initial-angle maps {times['angles']:.0f} s, one-cycle "
-        f"map {times['one_cycle']:.0f} s. Tables: `roa/*.csv` (one row per cell).",
+        f"map {times['one_cycle']:.0f} s. Tables: `roa/*.csv` (one row per cell; "
+        "`pvp_admissible.csv`: the S_b cells, the others are not simulated).",
     ]
     return lines
 

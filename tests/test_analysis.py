@@ -84,8 +84,9 @@ def test_roa_quick(tmp_path):
     res = roa.main(["--quick", "--out", str(tmp_path)])
     text = _page(tmp_path / "roa.md")
     assert "**Criterion.**" in text and "converged = held" in text
-    pvp = pd.read_csv(tmp_path / "roa" / "pvp.csv")
-    assert len(pvp) == 2 * 73 * 9 and pvp["admissible"].sum() > 0
+    assert len(res["pvp"]) == 2 * 73 * 9 and res["pvp"]["admissible"].sum() > 0
+    pvp = pd.read_csv(tmp_path / "roa" / "pvp_admissible.csv")
+    assert len(pvp) == res["pvp"]["admissible"].sum() and pvp["admissible"].all()
     # converged = status converged (in the box to the horizon) within the cycle budget
     assert (pvp.loc[pvp["converged"], "status"] == "converged").all()
     assert (pvp.loc[pvp["converged"], "n_cycles"] <= roa.N_CYCLES_MAX).all()
