@@ -170,12 +170,41 @@ def bench_scipy(n_traj: int, n_steps: int) -> dict:
     return dict(run_s=run_s, rate=n_traj * n_steps / run_s)
 
 
-# name: (function (batch, n_steps) -> dict, batch, n_steps full, n_steps quick); the first is the
-# reference of the "x ..." columns. Another baseline (e.g. Numba) is one more entry here.
+# name: (function (batch, n_steps) -> dict, batch, n_steps full, n_steps quick); each gives a column
+# "x name" of the rates relative to it. Another baseline is one more entry here.
+def _baseline(name: str):
+    """A baseline of :mod:`analysis.baselines` as ``(batch, n_steps) -> {"run_s", "rate"}``
+    (Numba's JIT time apart; the bench's own start states)."""
+
+    def bench(batch: int, n_steps: int) -> dict:
+        from analysis import baselines
+
+        fn = getattr(baselines, name)
+        q0, qd0 = baselines.start_states(batch)
+        fn(q0[:2], qd0[:2], n_steps=2)  # compile (Numba) or warm up
+        runs = []
+        for _ in range(3):
+            t = time.perf_counter()
+            fn(q0, qd0, n_steps=n_steps)
+            runs.append(time.perf_counter() - t)
+        run_s = float(np.median(runs))
+        return dict(run_s=run_s, rate=batch * n_steps / run_s)
+
+    return bench
+
+
 BASELINES = {
     "numpy vectorised RK4": (bench_numpy, 4096, 100, 20),
     "scipy solve_ivp loop": (bench_scipy, 4, 1500, 500),
+    "numpy unrolled stage 1": (_baseline("numpy_stage1"), 4096, 300, 20),
 }
+try:  # the optional extra: pip install -e '.[bench]'
+    import numba  # noqa: F401
+
+    BASELINES["numba prange stage 1"] = (_baseline("numba_stage1"), 4096, 1500, 50)
+    BASELINES["numba prange full hybrid"] = (_baseline("numba_hybrid"), 4096, 1500, 50)
+except ImportError:
+    pass
 
 
 def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> dict:
@@ -247,7 +276,7 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
     df = pd.DataFrame(rows)
     ref = df.set_index("impl")["rate"]
     for name in BASELINES:
-        df[f"x {name.split()[0]}"] = df["rate"] / ref[name]
+        df[f"x {name}"] = df["rate"] / ref[name]
     extra = {"numpy baseline model vs pmlum_jax.model (max abs diff)": check_numpy_model()}
     if not quick:
         single = bench_single(150.0, repeats=repeats)
@@ -311,6 +340,14 @@ def main(argv=None) -> dict:
         f"{r[('jax float64', big)] / ref['numpy vectorised RK4']:.3g} x the NumPy baseline and "
         f"{r[('jax float64', big)] / ref['scipy solve_ivp loop']:.3g} x the SciPy loop"
         + (f"; float32 {r[('jax float32', big)]:.3g}." if ("jax float32", big) in r.index else "."),
+        "- against the baselines a good engineer would write (`analysis/baselines.py`, checked against "
+        "the engine in `tests/test_baselines.py`): "
+        + "; ".join(
+            f"{r[('jax float64', big)] / ref[name]:.2g} x {name}"
+            for name in BASELINES
+            if "unrolled" in name or "numba" in name
+        )
+        + " (the Numba loops need the `bench` extra).",
     ]
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
     notes = []
