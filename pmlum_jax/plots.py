@@ -9,7 +9,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _wrap(a):
+def wrap_angle(a):
+    """Angles wrapped to (-pi, pi], in NumPy (``controllers.wrap`` is the JAX twin)."""
     return np.pi - np.mod(np.pi - np.asarray(a), 2 * np.pi)
 
 
@@ -149,7 +150,7 @@ def plot_trajectory(
         _band(a_xy, t, ep[:, j], f"C{j}", lab)
         a_xy.axhline(target[j], color=f"C{j}", ls=":", lw=1, label=f"{lab}_d")
     # errors on a log scale with the tolerance
-    err = np.abs(_wrap(q - q_d[None]))
+    err = np.abs(wrap_angle(q - q_d[None]))
     tol = float(tol_q) if tol_q is not None and np.isfinite(tol_q) else 1e-3
     floor = tol * 1e-7
     a_err.set_yscale("log")

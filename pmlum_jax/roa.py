@@ -33,7 +33,7 @@ from . import controllers as C  # noqa: E402
 from .cases import PAPER, paper_case  # noqa: E402
 from .model import preset as _preset  # noqa: E402
 from .model import pvp_params  # noqa: E402
-from .plots import _wrap  # noqa: E402
+from .plots import wrap_angle
 from .sweep import run_sweep  # noqa: E402
 
 NOT_ADMISSIBLE = "not_admissible"
@@ -190,15 +190,15 @@ def roa_map(
     q_grid = pl_angle_grid(361) if q_grid is None else np.asarray(q_grid, float)
     v_grid = velocity_grid(41, 0.2) if v_grid is None else np.asarray(v_grid, float)
     df = _grid_cells(q_grid, v_grid, etas, "q20", "v0")
-    q2d_w = float(_wrap(q_d[-1]))
+    q2d_w = float(wrap_angle(q_d[-1]))
     df["q2d"] = q2d_w
     df["admissible"] = s_b_mask(df["q20"], df["v0"], q2d_w)
     df["simulated"] = df["admissible"] if cells == "admissible" else True
     edge = np.pi / 2 if q2d_w >= 0 else -np.pi / 2
-    df["rel_pos"] = np.where(df["admissible"], (_wrap(df["q20"].to_numpy()) - edge) / (q2d_w - edge), np.nan)
+    df["rel_pos"] = np.where(df["admissible"], (wrap_angle(df["q20"].to_numpy()) - edge) / (q2d_w - edge), np.nan)
     tol_q, tol_v = float(options.get("tol_q", 1e-3)), float(options.get("tol_v", 1e-3))
     with np.errstate(divide="ignore", invalid="ignore"):
-        kq = np.log(tol_q / np.abs(_wrap(q2d_w - df["q20"].to_numpy()))) / np.log(df["eta1"].to_numpy())
+        kq = np.log(tol_q / np.abs(wrap_angle(q2d_w - df["q20"].to_numpy()))) / np.log(df["eta1"].to_numpy())
         kv = np.log(tol_v / np.abs(df["v0"].to_numpy())) / np.log(df["eta2"].to_numpy())
     df["n_cycles_pred"] = np.where(df["admissible"], np.maximum(1, np.ceil(np.fmax(kq, kv))), np.nan)
     sel = df.index[df["simulated"]]
@@ -291,7 +291,7 @@ def initial_angle_map(
     for col in sim.columns:
         if col not in df and col not in ("row", "seed"):
             df[col] = sim[col].to_numpy()
-    df["q2d"] = float(_wrap(c["q_d"][-1]))
+    df["q2d"] = float(wrap_angle(c["q_d"][-1]))
     df["admissible"] = np.isfinite(df["t_switch"].to_numpy(float))
     df["simulated"] = True
     df = _outcome_columns(df, n, n_cycles_max, dt)
@@ -333,7 +333,7 @@ def one_cycle_map(
     """
     q_d = target_angles(preset, q_d, q2d)
     n = len(q_d)
-    q2d_w = float(_wrap(q_d[-1]))
+    q2d_w = float(wrap_angle(q_d[-1]))
     q_grid = pl_angle_grid(361) if q_grid is None else np.asarray(q_grid, float)
     v_grid = velocity_grid(41, 0.2) if v_grid is None else np.asarray(v_grid, float)
     corr = [bool(period_correction)] if np.ndim(period_correction) == 0 else [bool(c) for c in period_correction]
@@ -368,13 +368,13 @@ def one_cycle_map(
     A, T = df["A_first"].to_numpy(), df["T_first"].to_numpy()
     N = float(pvp_params(_preset(preset)).N)
     dv_pred = A**2 * T**3 * N**2 * np.sin(2 * q20) / (64 * np.pi**2)  # eq. 36
-    df["ratio_q"] = np.asarray(_wrap(q2d_w - q1) / _wrap(q2d_w - q20))
+    df["ratio_q"] = np.asarray(wrap_angle(q2d_w - q1) / wrap_angle(q2d_w - q20))
     df["ratio_v"] = v1 / v0
     df["eta1_pred"] = 1 - (1 - df["eta1"]) * T / df["T_eq41"]
     df["eta2_pred"] = 1 + dv_pred / v0
     df["misfit_q"] = df["ratio_q"] - df["eta1_pred"]
     df["misfit_v"] = df["ratio_v"] - df["eta2_pred"]
-    df["dq_ratio"] = np.asarray(_wrap(q1 - q20)) / (v0 * T)  # eq. 27
+    df["dq_ratio"] = np.asarray(wrap_angle(q1 - q20)) / (v0 * T)  # eq. 27
     df["dv_ratio"] = (v1 - v0) / dv_pred  # eq. 36
     df["steps_per_cycle"] = T / dt
     df["resolved"] = df["steps_per_cycle"] >= MIN_STEPS_PER_CYCLE
