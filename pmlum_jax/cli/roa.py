@@ -13,6 +13,7 @@ from ..cases import PAPER
 from ..io import new_out_dir
 from ..roa import (
     MIN_STEPS_PER_CYCLE,
+    N_CYCLES_MAX,
     failure_table,
     initial_angle_map,
     one_cycle_map,
@@ -66,7 +67,12 @@ def register(sub):
     p.add_argument(
         "--one-cycle", action="store_true", help="also the one-cycle map, with and without --period-correction"
     )
-    p.add_argument("--n-cycles-max", type=int, default=30, help="cycle budget of 'converged' (default 30)")
+    p.add_argument(
+        "--n-cycles-max",
+        type=int,
+        default=N_CYCLES_MAX,
+        help=f"cycle budget of 'converged' (default {N_CYCLES_MAX})",
+    )
     p.add_argument(
         "--dt", type=float, default=0.005, help="RK4 step [s] (default 0.005; 0.01 misjudges ~5 %% of AAP1's cells)"
     )
@@ -158,10 +164,10 @@ def cmd_roa(a):
     progress = not a.no_progress
     t0 = time.time()
     crit = (
-        f"converged = all joints within tolerance (1e-3 rad, 1e-3 rad/s) at some step, with at "
-        f"most {a.n_cycles_max} steering cycles; failed = admissible, not converged, no longer "
-        f"steering; still steering = undecided at the horizon; held = still within tolerance at "
-        f"the horizon (no friction: the PL drifts out at its residual speed)"
+        f"converged = status converged (all joints within the tolerance box, 1e-3 rad and 1e-3 rad/s "
+        f"by default, from t_converged, the start of their final stay, to the horizon), with at most "
+        f"{a.n_cycles_max} steering cycles; failed = admissible, not converged, no longer steering; "
+        f"still steering = undecided at the horizon"
     )
     figs, tables, lines = {}, {}, [f"# Where the steering works: {a.preset.upper()}", ""]
     if a.over_initial_angles:
