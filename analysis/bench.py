@@ -58,23 +58,25 @@ def _scenarios(batch: int, dtype):
     return scn._replace(q0=scn.q0 + jnp.asarray(rng.normal(0, 0.2, (batch, 3)), scn.q0.dtype))
 
 
-def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3) -> dict:
-    """``rollout_batch`` on ``batch`` AAP1 trajectories: compile s (first call minus the median
-    run), median run s of ``repeats`` further calls, trajectory-steps/s."""
-    scn = _scenarios(batch, dtype)
-    devices = jax.devices()
-    if len(devices) > 1 and batch % len(devices) == 0:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        scn = jax.device_put(scn, NamedSharding(Mesh(np.array(devices), ("b",)), PartitionSpec("b")))
+def _timed(fn, repeats: int) -> tuple[float, list[float]]:
+    """``(first, runs)``: seconds of a first call of ``fn`` (compile, JIT or warm-up included)
+    and of ``repeats`` further calls."""
     t = time.perf_counter()
-    jax.block_until_ready(rollout_batch(scn, n_steps))
+    fn()
     first = time.perf_counter() - t
     runs = []
     for _ in range(repeats):
         t = time.perf_counter()
-        jax.block_until_ready(rollout_batch(scn, n_steps))
+        fn()
         runs.append(time.perf_counter() - t)
+    return first, runs
+
+
+def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3) -> dict:
+    """``rollout_batch`` on ``batch`` AAP1 trajectories: compile s (first call minus the median
+    run), median run s of ``repeats`` further calls, trajectory-steps/s."""
+    scn = _scenarios(batch, dtype)  # rollout_batch shards it over the devices itself
+    first, runs = _timed(lambda: jax.block_until_ready(rollout_batch(scn, n_steps)), repeats)
     run_s = float(np.median(runs))
     return dict(
         compile_s=max(first - run_s, 0.0), run_s=run_s, rate=batch * n_steps / run_s, spread=max(runs) / min(runs)
@@ -182,12 +184,7 @@ def _baseline(name: str):
         fn = getattr(baselines, name)
         q0, qd0 = baselines.start_states(batch)
         fn(q0[:2], qd0[:2], n_steps=2)  # compile (Numba) or warm up
-        runs = []
-        for _ in range(3):
-            t = time.perf_counter()
-            fn(q0, qd0, n_steps=n_steps)
-            runs.append(time.perf_counter() - t)
-        run_s = float(np.median(runs))
+        run_s = float(np.median(_timed(lambda: fn(q0, qd0, n_steps=n_steps), 3)[1]))
         return dict(run_s=run_s, rate=batch * n_steps / run_s)
 
     return bench
@@ -214,14 +211,7 @@ def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> 
     c.pop("meta")
     scn = make_scenario(c.pop("arm"), c.pop("q0"), c.pop("q_d"), **c, dt=dt)
     n = n_steps_for(t_final, dt)
-    t = time.perf_counter()
-    jax.block_until_ready(rollout(scn, n))
-    first = time.perf_counter() - t
-    runs = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(rollout(scn, n))
-        runs.append(time.perf_counter() - t)
+    first, runs = _timed(lambda: jax.block_until_ready(rollout(scn, n)), repeats)
     run_s = float(np.median(runs))
     return dict(compile_s=max(first - run_s, 0.0), run_s=run_s)
 
