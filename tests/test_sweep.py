@@ -241,3 +241,13 @@ def test_model_error_per_field_and_invalid_plant():
     assert len(build_rows(ok)) == 2
     with pytest.raises(UserError, match="model_error_l.*l <= L"):
         load_definition(grid_def(axes={"model_error_l": {"values": [1.5]}}))  # l = 1.25 L
+
+
+def test_base_overrides_of_a_loaded_definition():
+    """``load_definition(definition, base)`` re-validates the original table with the overrides."""
+    d = load_definition(grid_def(axes={"eta1": {"values": [0.5]}}))
+    e = load_definition(d, {"sb_margin": 0.2})
+    assert e.base["sb_margin"] == 0.2 and d.base["sb_margin"] == 0.3 and e.hash != d.hash
+    assert load_definition(d) is d
+    with pytest.raises(UserError, match="'sb_margin' must be in"):
+        load_definition(d, {"sb_margin": 1.5})

@@ -105,6 +105,7 @@ class SweepDefinition:
     run: RunSettings
     base: dict
     axes: dict
+    raw: dict = dataclasses.field(default_factory=dict, repr=False)  # the table it was read from
     _bases: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict:
@@ -171,7 +172,9 @@ def load_definition(source, base=None) -> SweepDefinition:
     key before any computation.
     """
     if isinstance(source, SweepDefinition):
-        return source if not base else load_definition(dict(source.to_dict(), base=dict(source.base, **base)))
+        if not base:
+            return source
+        return load_definition(dict(source.raw, base=dict(source.raw.get("base", {}), **base)))
     if isinstance(source, (str, Path)):
         where, raw = str(source), read_toml(source)
     else:
@@ -269,7 +272,7 @@ def load_definition(source, base=None) -> SweepDefinition:
             fail("base.profile", str(e))
     from .rows import base_keys, check_rows
 
-    sweep = SweepDefinition(**d)
+    sweep = SweepDefinition(**d, raw=raw)
     # Build every base once: bad base values, contradictions and unreachable targets fail here.
     for p in presets:
         for c, prof in base_keys(sweep):
