@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -145,20 +146,26 @@ def steering_input(A, T, s, s_piece=None):
     return sign * A * cos, sign * A / w * sin, sign * A / w**2 * (1 - cos)
 
 
-def active_accel(cp: ControlParams, st: SteerState, t, q, qd, q_d, t_piece=None):
+def active_accel(cp: ControlParams, st: SteerState, t, q, qd, q_d, t_piece=None, steering=True):
     """Active accelerations commanded in mode ``st.mode``: a list of m scalars.
 
     STAGE1 and DONE: eq. 16 on all active links. STEER and APPROACH: links 0..m-2 held by
     eq. 16, link m-1 follows ``u(t)`` (eq. 33), plus PD feedback around its planned path
-    when ``link_m_feedback``. ``t_piece``: see :func:`steering_input`.
+    when ``link_m_feedback``. ``t_piece``: see :func:`steering_input`. ``steering`` False
+    promises that no trajectory of the batch is in a cycle, so that ``u`` is not evaluated
+    (a batch-level flag; the result is the same).
     """
     v = stage1_accel(cp, q, qd, q_d)
     t_piece = t if t_piece is None else t_piece
-    u, u1, u2 = steering_input(st.A, st.T, t - st.t_c, t_piece - st.t_c)
-    fb = cp.link_m_feedback * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
     m = q.shape[0] - 1
-    cycling = (st.mode == STEER) | (st.mode == APPROACH)
-    return [v[j] for j in range(m - 1)] + [jnp.where(cycling, u + fb, v[m - 1])]
+
+    def cycle_input():
+        u, u1, u2 = steering_input(st.A, st.T, t - st.t_c, t_piece - st.t_c)
+        fb = cp.link_m_feedback * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
+        return jnp.where((st.mode == STEER) | (st.mode == APPROACH), u + fb, v[m - 1])
+
+    last = cycle_input() if steering is True else jax.lax.cond(steering, cycle_input, lambda: v[m - 1])
+    return [v[j] for j in range(m - 1)] + [last]
 
 
 def _even_steps(T, dt):
@@ -287,7 +294,20 @@ def settled_pl(cp: ControlParams, q, qd, q_d, Mp):
     return q2, v
 
 
-def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp):
+class ModeEvents(NamedTuple):
+    """What the switching logic decides at a step boundary, per trajectory (:func:`mode_events`)."""
+
+    q2: jnp.ndarray  # the PL angle and velocity it is judged by (:func:`settled_pl`)
+    v: jnp.ndarray
+    dv: jnp.ndarray  # velocity change an approach cycle aims for (:func:`approach_push`)
+    learn: jnp.ndarray  # a steering cycle ended: update the learned gain
+    steer: jnp.ndarray  # start a steering cycle
+    approach: jnp.ndarray  # start an approach cycle
+    done: jnp.ndarray  # -> DONE
+    to_stage1: jnp.ndarray  # -> STAGE1
+
+
+def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp, approaching=True) -> ModeEvents:
     """Switching logic at a step boundary (S_1 = S_a and S_b; Algorithm 2; §7.1-7.2).
 
     STAGE1 -> STEER when S_a holds and S_b holds with the margin (and, with ``approach``,
@@ -299,34 +319,58 @@ def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     -> next cycle; otherwise back to STAGE1 (links held). An approach cycle always ends in
     STAGE1. In DONE the links are held; a PL that drifts more than half the tolerance from
     q2d is steered again (a cycle if S_b holds, else STAGE1).
+
+    ``approaching`` False promises that no trajectory of the batch has ``approach`` on, so
+    that :func:`approach_push` is skipped (a batch-level flag; the result is the same).
     """
     q2d = q_d[-1]
     q2, v = settled_pl(cp, q, qd, q_d, Mp)
     e = wrap(q2 - q2d)
     cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
-    st = st._replace(gain=jnp.where(cycle_end & (st.mode == STEER), learned_gain(cp, st, v), st.gain))
     sa = s_a(cp, q, qd, q_d)
     sb = s_b(q2, v, q2d)
     approach_on = cp.approach > 0
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
-    push, dv = approach_push(cp, q2, v, q2d)
+    push, dv = jax.lax.cond(
+        approaching, lambda: approach_push(cp, q2, v, q2d), lambda: (jnp.zeros((), bool), jnp.zeros_like(v))
+    )
     approach = (st.mode == STAGE1) & sa & ~switch & approach_on & push
     steer_end = cycle_end & (st.mode == STEER)
     at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
     drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
-    steer = switch | (steer_end & ~at_rest & sb) | (drifted & sb)
-    new = SteerState(
-        *(
-            jnp.where(steer, a, jnp.where(approach, b, c))
-            for a, b, c in zip(
-                start_cycle(arm, cp, st, t, q2, v, q2d, dt), approach_cycle(arm, cp, st, t, q2, v, dv, dt), st
-            )
-        )
+    return ModeEvents(
+        q2=q2,
+        v=v,
+        dv=dv,
+        learn=steer_end,
+        steer=switch | (steer_end & ~at_rest & sb) | (drifted & sb),
+        approach=approach,
+        done=steer_end & at_rest,
+        to_stage1=(steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb),
     )
-    to_stage1 = (steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb)
-    mode = jnp.where(steer_end & at_rest, DONE, jnp.where(to_stage1, STAGE1, new.mode))
-    return new._replace(mode=mode)
+
+
+def any_event(ev: ModeEvents):
+    """Whether :func:`apply_events` changes the state: False for most trajectories at most steps."""
+    return ev.learn | ev.steer | ev.approach | ev.done | ev.to_stage1
+
+
+def apply_events(arm: Arm, cp: ControlParams, st: SteerState, t, q2d, dt, ev: ModeEvents) -> SteerState:
+    """The state after the events ``ev`` of :func:`mode_events`: the learned gain, a new
+    steering or approach cycle, the mode. Exactly ``st`` where :func:`any_event` is False."""
+    st = st._replace(gain=jnp.where(ev.learn, learned_gain(cp, st, ev.v), st.gain))
+    started = start_cycle(arm, cp, st, t, ev.q2, ev.v, q2d, dt)
+    approaching = approach_cycle(arm, cp, st, t, ev.q2, ev.v, ev.dv, dt)
+    new = SteerState(
+        *(jnp.where(ev.steer, a, jnp.where(ev.approach, b, c)) for a, b, c in zip(started, approaching, st))
+    )
+    return new._replace(mode=jnp.where(ev.done, DONE, jnp.where(ev.to_stage1, STAGE1, new.mode)))
+
+
+def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp):
+    """:func:`mode_events` then :func:`apply_events`: the new state of one trajectory."""
+    return apply_events(arm, cp, st, t, q_d[-1], dt, mode_events(arm, cp, st, t, q, qd, q_d, dt, Mp))
 
 
 def schur_active(M):

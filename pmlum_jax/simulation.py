@@ -83,7 +83,17 @@ def materialize(tree, token):
     return jax.lax.cond(token > 0, lambda x: x, lambda x: jax.tree.map(lambda a: a + a, x), tree)
 
 
-def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token=None):
+class Flags(NamedTuple):
+    """Batch-level facts of one step, each True if it holds for any trajectory of the batch
+    (a device's shard): work that no trajectory needs is skipped by a ``lax.cond``, whose
+    branches give every trajectory the same result, so a row does not depend on its batch."""
+
+    steering: jnp.ndarray  # some trajectory is in a cycle (u of eq. 33 is needed)
+    disturbed: jnp.ndarray  # some trajectory has a disturbance or an observer estimate
+    observing: jnp.ndarray  # some trajectory runs the disturbance observer (dob_tau > 0)
+
+
+def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags: Flags):
     """Closed loop at one state: ``(qdd, tau_a, v, M_ctrl)``.
 
     ``v`` are the commanded active accelerations, ``tau_a`` the PFL torques that realise them
@@ -91,18 +101,20 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token=None):
     controller's mass matrix (nested lists).
     """
     q, qd = x
-    v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid)
+    v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid, flags.steering)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     n = q.shape[0]
     v, trig = materialize((v, relative_trig(q)), token)
     M, H = materialize(mass_bias_terms(scn.arm, q, qd, trig), token)
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque
-        # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat).
+        # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat),
+        # exactly 0 without either (then skipped).
         M_ctrl = M
         tau_a, qdd_p = C.pfl(M, H, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
-        extra = solve_terms(M, [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]])
+        r = [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]]
+        extra = _unless(flags.disturbed, lambda: solve_terms(M, r), [jnp.zeros_like(qdd_p)] * n)
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
         M_ctrl, H_ctrl = materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig), token)
@@ -111,6 +123,11 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token=None):
         rhs = materialize([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]], token)
         qdd = jnp.stack(solve_terms(M, rhs))
     return materialize(qdd, token), tau_a, v, M_ctrl
+
+
+def _unless(flag, compute, skipped):
+    """``compute()``, or ``skipped`` (what it would give) where the batch-level ``flag`` is False."""
+    return compute() if flag is True else jax.lax.cond(flag, compute, lambda: skipped)
 
 
 def _vector_field(t, x, *args):
@@ -183,36 +200,86 @@ def _init(scn: Scenario) -> Carry:
     )
 
 
+EVENT_LANES = 16  # per device: lanes whose mode update is computed apart (:func:`_on_event_lanes`)
+
+
+def _on_event_lanes(f, mask, keep, *args):
+    """``vmap(f)(*args)`` for a function that gives ``keep`` wherever ``mask`` is False,
+    computed on the ``mask`` lanes only.
+
+    At most :data:`EVENT_LANES` of them are gathered, updated and scattered back; with none
+    nothing is computed, with more every lane is (a ``lax.switch``). A row's bits are the
+    same either way: the same arithmetic runs on it.
+    """
+    B = mask.shape[0]
+    K = min(EVENT_LANES, B)
+    idx = jnp.nonzero(mask, size=K, fill_value=B)[0]  # B: a padding slot, dropped on the way back
+
+    def few():
+        out = jax.vmap(f)(*jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), args))
+        return jax.tree.map(lambda k, o: k.at[idx].set(o, mode="drop"), keep, out)
+
+    count = jnp.sum(mask)
+    return jax.lax.switch((count > 0).astype(jnp.int32) + (count > K), [lambda: keep, few, lambda: jax.vmap(f)(*args)])
+
+
+def _cycling(st: C.SteerState):
+    return (st.mode == C.STEER) | (st.mode == C.APPROACH)
+
+
+def _observe(scn: Scenario, c: Carry, k, steering):
+    """The observer's estimate after the last step: it compares that step's change of
+    velocity with what the law asked for (:func:`controllers.observer_update`)."""
+    dt = scn.dt
+    t = k * dt
+    v_end = jnp.stack(C.active_accel(scn.ctrl, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2, steering))
+    m = v_end.shape[0]
+    S = [[c.S_prev[i, j] for j in range(m)] for i in range(m)]
+    updated = C.observer_update(scn.ctrl, c.steer, c.d_hat, S, c.qd_prev, c.qd[:m], c.v_prev, v_end, dt)
+    return jnp.where(k > 0, updated, c.d_hat)
+
+
 def _step(scn: Scenario, record: bool, token, c: Carry, k):
-    """One step: events and metrics on the state at ``t = k dt``, then one RK4 step.
+    """One step of the whole batch (a leading axis on every leaf of ``scn`` and ``c``).
+
+    Events and metrics on the state at ``t = k dt``, the mode update (computed on the few
+    trajectories with an event, :func:`_on_event_lanes`), then one RK4 step (:func:`_advance`).
+    Work that no trajectory of the batch needs is skipped (:class:`Flags`).
+    """
+    t = k * scn.dt
+    cp, arm = scn.ctrl, controller_arm(scn)
+    ev = jax.vmap(_state_events)(scn, c, t)
+    was_cycling = jnp.any(_cycling(c.steer))
+    observing = jnp.any(cp.dob_tau > 0)
+    d_hat = _unless(observing, lambda: jax.vmap(_observe, (0, 0, None, None))(scn, c, k, was_cycling), c.d_hat)
+    approaching = jnp.any(cp.approach > 0)
+    events = jax.vmap(C.mode_events, (0,) * 9 + (None,))(
+        arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
+    )
+    st = _on_event_lanes(
+        C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events
+    )
+    flags = Flags(
+        steering=jnp.any(_cycling(st)),
+        disturbed=jnp.any(scn.dist != 0) | jnp.any(d_hat != 0),
+        observing=observing,
+    )
+    return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, 0, None, None))(
+        scn, c, ev, st, d_hat, k, flags
+    )
+
+
+def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, flags: Flags, *, record, token):
+    """One trajectory: metrics of the step and one RK4 step in the new mode ``st``.
 
     Everything but the new ``(q, qd)`` depends only on the state at the start of the step:
     XLA on CPU recomputes a shared subexpression in every output fusion that needs it, so
     keeping the RK4 graph out of the event and metric outputs roughly halves the step cost.
     """
-    dt, cp = scn.dt, scn.ctrl
+    dt = scn.dt
     t = k * dt
-    ev = _state_events(scn, c, t)
     bad = ev.diverged
-    # the observer compares the last step's change of velocity with what its law asked for
-    v_end = jnp.stack(C.active_accel(cp, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2))
-    m = v_end.shape[0]
-    d_hat = jnp.where(
-        k > 0,
-        C.observer_update(
-            cp,
-            c.steer,
-            c.d_hat,
-            [[c.S_prev[i, j] for j in range(m)] for i in range(m)],
-            c.qd_prev,
-            c.qd[:m],
-            c.v_prev,
-            v_end,
-            dt,
-        ),
-        c.d_hat,
-    )
-    st = materialize(C.update_mode(controller_arm(scn), cp, c.steer, t, c.q, c.qd, scn.q_d, dt, c.Mp_prev), token)
+    m = scn.q0.shape[0] - 1
     switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
     # End of the first cycle: the PL coasts (u = 0) for the part of the step past T.
     late = t - c.steer.t_c - c.steer.T
@@ -220,9 +287,9 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
     t_mid = t + dt / 2
     # the first RK4 stage is the state at the step start: it also gives the applied torque
-    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), scn, st, d_hat, t_mid, token)
+    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), scn, st, d_hat, t_mid, token, flags)
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
-    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, k1=(c.qd, qdd))
+    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, flags, k1=(c.qd, qdd))
     new = ev._replace(
         q=jnp.where(bad, c.q, q),
         qd=jnp.where(bad, c.qd, qd),
@@ -235,7 +302,7 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
         d_hat=d_hat,
         qd_prev=c.qd[:m],
         v_prev=jnp.stack(v),
-        S_prev=jnp.stack([jnp.stack(row) for row in C.schur_active(M_ctrl)]),
+        S_prev=_unless(flags.observing, lambda: jnp.stack([jnp.stack(r) for r in C.schur_active(M_ctrl)]), c.S_prev),
         Mp_prev=jnp.stack(M_ctrl[-1]),
     )
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
@@ -282,6 +349,13 @@ def metrics(scn: Scenario, c: Carry) -> dict:
     )
 
 
+def _run(scn: Scenario, n_steps: int, record: bool, token):
+    """:func:`rollout` of a batch (leading axis on every leaf): one ``lax.scan`` of :func:`_step`."""
+    c, traj = jax.lax.scan(partial(_step, scn, record, token), jax.vmap(_init)(scn), jnp.arange(n_steps))
+    met = jax.vmap(lambda s, c: metrics(s, _final(s, c, n_steps)))(scn, c)
+    return met, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj) if record else None)
+
+
 @partial(jax.jit, static_argnames=("n_steps", "record"))
 def rollout(scn: Scenario, n_steps: int, record: bool = False, token=None):
     """Run ``n_steps`` steps of the hybrid closed loop; returns ``(metrics, trajectory)``.
@@ -291,37 +365,39 @@ def rollout(scn: Scenario, n_steps: int, record: bool = False, token=None):
     approach) started so far, applied during it. ``token``: a run-time
     int32 1 that switches on the fusion barriers of :func:`materialize` (``None``: none; the
     arithmetic, and so the result, is the same either way). Batch with
-    :func:`rollout_batch`.
+    :func:`rollout_batch`: a single trajectory runs as a batch of one, on the same code.
     """
-    c, traj = jax.lax.scan(partial(_step, scn, record, token), _init(scn), jnp.arange(n_steps))
-    return metrics(scn, _final(scn, c, n_steps)), traj
+    return jax.tree.map(lambda x: x[0], _run(jax.tree.map(lambda x: x[None], scn), n_steps, record, token))
 
 
 def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=None):
-    """``vmap`` of :func:`rollout` over a batch (leading axis on every leaf), on every device.
+    """:func:`rollout` of a batch (leading axis on every leaf), on every device.
 
-    The batch is padded to a multiple of the device count (repeating its last row), sharded
+    The batch is padded to a multiple of the device count (repeating its last row), split
     across ``devices`` (default ``jax.devices()``: every core with pmlum_jax's host settings,
-    or every GPU) and the results are returned unpadded; a row's result does not depend on the
-    batch it runs in. Without ``record`` only the metrics are returned and nothing is stored
-    per step. The vector field's intermediates pass fusion barriers (:func:`materialize`),
-    whose token is given here as a run-time argument so that the compiler cannot fold it.
+    or every GPU; each device runs its share alone, ``shard_map``) and the results are
+    returned unpadded; a row's result does not depend on the batch it runs in. Without
+    ``record`` only the metrics are returned and nothing is stored per step. The vector
+    field's intermediates pass fusion barriers (:func:`materialize`), whose token is given
+    here as a run-time argument so that the compiler cannot fold it.
     """
-    devices = jax.devices() if devices is None else list(devices)
+    devices = tuple(jax.devices() if devices is None else devices)
     B = jax.tree.leaves(scn)[0].shape[0]
     pad = (-B) % len(devices)
     if pad:
         scn = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), scn)
-    if len(devices) > 1:
-        mesh = jax.sharding.Mesh(np.array(devices), ("rows",))
-        scn = jax.device_put(scn, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rows")))
-    out = _rollout_batch(scn, n_steps, record, jnp.ones((), jnp.int32))
+    out = _rollout_batch(scn, n_steps, record, jnp.ones((), jnp.int32), jax.sharding.Mesh(np.array(devices), ("rows",)))
     return jax.tree.map(lambda x: x[:B], out) if pad else out
 
 
-@partial(jax.jit, static_argnames=("n_steps", "record"))
-def _rollout_batch(scn, n_steps, record, token):
-    met, traj = jax.vmap(lambda s: rollout.__wrapped__(s, n_steps, record, token))(scn)
+@partial(jax.jit, static_argnames=("n_steps", "record", "mesh"))
+def _rollout_batch(scn, n_steps, record, token, mesh):
+    rows, every = jax.sharding.PartitionSpec("rows"), jax.sharding.PartitionSpec()
+    # check_vma off: the batch-level flags (Flags) are per device, which is what is meant
+    run = jax.shard_map(
+        lambda s, tok: _run(s, n_steps, record, tok), mesh=mesh, in_specs=(rows, every), out_specs=rows, check_vma=False
+    )
+    met, traj = run(scn, token)
     return (met, traj) if record else met
 
 

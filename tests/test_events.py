@@ -1,0 +1,71 @@
+"""The batch-level step: a row's bits do not depend on what else is in its batch.
+
+The step skips work no row of the batch needs (`simulation.Flags`) and computes the mode
+update only on the rows with an event (`simulation._on_event_lanes`, capacity
+`EVENT_LANES`); both must leave every row exactly as it would be alone.
+"""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pmlum_jax as pj
+from pmlum_jax import simulation as S
+
+QD = [1.4290, -1.0792, -1.8458]
+N_STEPS = 1500  # 30 s at dt = 0.02: stage 1, switches and cycles happen in it
+
+
+def _mixed_rows():
+    """Paper and robust rows, a disturbed one, one with a model error and a PVP start."""
+    arm = pj.preset("AAP1")
+    rng = np.random.default_rng(3)
+    rows = []
+    for i in range(8):
+        q0 = np.asarray(QD) + rng.normal(0, 0.25, 3)
+        kw = dict(dt=0.02, sb_margin=0.3, link_m_feedback=True)
+        if i % 2:
+            kw = dict(dt=0.02, profile="robust")
+        if i == 3:
+            kw["dist"] = [2e-4, -1e-4, 0.0]
+        if i == 5:
+            kw["arm_plant"] = pj.Arm(*(np.asarray(a) * 1.02 for a in arm))
+        rows.append(pj.make_scenario(arm, q0, QD, **kw))
+    exact = [r for r in rows if r.arm_ctrl is None]
+    modelled = [r for r in rows if r.arm_ctrl is not None]
+    return exact, modelled
+
+
+def _run(scns, lanes):
+    """The batched rollout with an event capacity of ``lanes`` (a fresh trace)."""
+    old, S.EVENT_LANES = S.EVENT_LANES, lanes
+    try:
+        run = jax.jit(partial(S._run, n_steps=N_STEPS, record=False, token=None))
+        return jax.tree.map(np.asarray, run(S.stack(scns))[0])
+    finally:
+        S.EVENT_LANES = old
+
+
+@pytest.mark.parametrize("lanes", [1, 16])
+def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes):
+    """With capacity 1 most event steps take the every-row branch, with 16 the compacted one."""
+    for scns in _mixed_rows():
+        batch = _run(scns, lanes)
+        assert batch["n_cycles"].max() > 0  # the batch steers: events happened
+        for i, scn in enumerate(scns):
+            single = jax.tree.map(np.asarray, S.rollout(scn, N_STEPS)[0])
+            for k, v in single.items():
+                np.testing.assert_array_equal(batch[k][i], v, err_msg=f"row {i} {k}")
+
+
+def test_event_lanes_branches(monkeypatch):
+    """None, few and more lanes than the capacity with an event: the values of updating every lane."""
+    monkeypatch.setattr(S, "EVENT_LANES", 2)
+    keep = jnp.arange(10.0)
+    for lanes in ([], [3, 7], [0, 9], range(10)):
+        mask = jnp.zeros(10, bool).at[jnp.asarray(list(lanes), int)].set(True)
+        got = S._on_event_lanes(lambda x, flag: jnp.where(flag, -x, x), mask, keep, keep, mask)
+        np.testing.assert_array_equal(got, np.where(mask, -keep, keep))
