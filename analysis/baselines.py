@@ -8,6 +8,8 @@ the JAX engine (:mod:`pmlum_jax.simulation`), so that the results can be checked
   (B,) vectors, the stage-1 controller of eq. 16 as collocated PFL (active accelerations
   ``v = -P (q_a - q_ad) - D qd_a`` imposed, the passive row solved for ``qdd_p``, the active
   torques computed at each step start, as the engine does for its ``max_abs_tau``);
+* :func:`numpy_hybrid`: NumPy over the batch, the full hybrid controller of :func:`numba_hybrid`
+  with every controller variable a (B,) vector and the switching logic as masks;
 * :func:`numba_stage1`: the same loop in Numba, ``prange`` over trajectories, scalar code
   inside (only the passive row of ``M`` and ``H`` is needed: ``qdd_a = v``,
   ``qdd_p = -(M_pa v + H_p) / M_pp``);
@@ -17,7 +19,7 @@ the JAX engine (:mod:`pmlum_jax.simulation`), so that the results can be checked
 
 Numba is an optional extra (``pip install -e '.[bench]'``); this module imports without it and
 the Numba functions raise ``ImportError`` when called. :func:`measure` times them (and
-``numpy_stage1``) in trajectory-steps per second.
+the NumPy ones) in trajectory-steps per second.
 
 The closed form (docs/method.md §1): with ``phi_j = theta_j - theta_0`` (``theta`` the absolute
 angles) and ``c`` from :func:`pmlum_jax.model.coefficient_terms`, the absolute-angle mass
@@ -284,6 +286,133 @@ def numpy_stage1(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=30
         ]
     q, qd = np.stack(x[:3], 1), np.stack(x[3:], 1)
     return (q, qd, max_tau) if return_tau else (q, qd)
+
+
+def _np_wrap(a):
+    """controllers.wrap: pi - mod(pi - a, 2 pi), mod as jnp.remainder."""
+    r = np.fmod(_PI - a, _TWO_PI)
+    return _PI - np.where((r != 0) & (r < 0), r + _TWO_PI, r)
+
+
+def _np_s_b(q20, v0, q2d, margin):
+    """controllers.s_b (eqs. 45a-d) with margin, over the batch (q2d a scalar)."""
+    q20, q2d = _np_wrap(q20), float(_np_wrap(np.float64(q2d)))
+    edge = _HALF_PI if q2d >= 0 else -_HALF_PI
+    same = (np.sign(q20 - edge) == np.sign(q2d - edge)) & (np.sign(q20) == np.sign(q2d))
+    from_above = (q2d < _HALF_PI) if q2d >= 0 else (q2d < -_HALF_PI)
+    toward = ((q20 > q2d) & (v0 < 0)) if from_above else ((q20 < q2d) & (v0 > 0))
+    return same & toward & (np.abs(q20 - q2d) <= (1 - margin) * abs(edge - q2d))
+
+
+def numpy_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15000, *, trig="libm", **ctrl) -> dict:
+    """:func:`numba_hybrid` in NumPy over the batch: every joint and every controller variable
+    a (B,) vector, the closed form unrolled (:func:`_np_pfl`), the switching logic as masks,
+    ``u(t)`` evaluated for every row and selected where a row steers. Returns the same dict."""
+    q0, qd0, q_d = _inputs(q0, qd0, q_d)
+    P0, P1, D0, D1 = _gains(P, D)
+    p = hybrid_params(**ctrl)
+    cc = aap1_constants()
+    N = cc[6]
+    sincos = _np_sincos_engine if trig == "engine" else _np_sincos_libm
+    qa0, qa1, q2d = q_d
+    B = q0.shape[0]
+    h2, h6, two_dt, end_tol = dt / 2, dt * _SIXTH, 2 * dt, 1e-6 * dt
+    x0, x1, x2 = (np.array(q0[:, j]) for j in range(3))
+    w0, w1, w2 = (np.array(qd0[:, j]) for j in range(3))
+    mode = np.full(B, STAGE1)
+    n_cycles = np.zeros(B, np.int64)
+    t_c, T, A, t1, t_switch, t_conv = (np.full(B, np.nan) for _ in range(6))
+    max_tau = np.zeros(B)
+    bad = np.zeros(B, bool)
+
+    def accel(t, t_piece, x0, x1, w0, w1):
+        v0 = -P0 * (x0 - qa0) - D0 * w0
+        v1 = -P1 * (x1 - qa1) - D1 * w1
+        s, sp = t - t_c, t_piece - t_c
+        w = _FOUR_PI / T
+        sg = np.where(sp < T / 2, 1.0, -1.0) * ((sp >= 0) & (sp < T))
+        sn, cs = sincos(w * s)
+        sA = sg * A
+        u1 = sA * T * _INV_FOUR_PI * sn
+        u2 = sA / (w * w) * (1 - cs)
+        fb = p["link_m_feedback"] * (P1 * (qa1 + u2 - x1) + D1 * (u1 - w1))
+        return v0, np.where(mode == STEER, sA * cs + fb, v1)
+
+    def qdd_p(x1, x2, w0, w1, w2, v0, v1):
+        return _np_pfl(cc[:6], x1, x2, w0, w1, w2, v0, v1, sincos)
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for k in range(n_steps + 1):
+            t = k * dt
+            # -- simulation._state_events on the state at t
+            bad |= ~(np.isfinite(x0) & np.isfinite(x1) & np.isfinite(x2))
+            bad |= ~((np.abs(w0) < QD_DIVERGED) & (np.abs(w1) < QD_DIVERGED) & (np.abs(w2) < QD_DIVERGED))
+            sa = (np.abs(x0 - qa0) <= p["e1"]) & (np.abs(x1 - qa1) <= p["e1"])
+            sa &= (np.abs(w0) <= p["e2"]) & (np.abs(w1) <= p["e2"])
+            t1 = np.where(np.isnan(t1) & sa & ~bad, t, t1)
+            inside = (np.abs(_np_wrap(x0 - qa0)) <= p["tol_q"]) & (np.abs(_np_wrap(x1 - qa1)) <= p["tol_q"])
+            inside &= (np.abs(_np_wrap(x2 - q2d)) <= p["tol_q"]) & (np.abs(w0) <= p["tol_v"])
+            inside &= (np.abs(w1) <= p["tol_v"]) & (np.abs(w2) <= p["tol_v"]) & ~bad
+            t_conv = np.where(inside, np.where(np.isnan(t_conv), t, t_conv), np.nan)
+            if k == n_steps:
+                break
+            # -- controllers.update_mode (paper profile)
+            e = _np_wrap(x2 - q2d)
+            cycle_end = (mode == STEER) & (t - t_c >= T - end_tol)
+            at_rest = (np.abs(e) <= p["stop_q"]) & (np.abs(w2) <= p["stop_v"])
+            drifted = (mode == DONE) & ((np.abs(e) > p["tol_q"] / 2) | (np.abs(w2) > p["tol_v"] / 2))
+            sb = _np_s_b(x2, w2, q2d, 0.0)
+            switch = (mode == STAGE1) & sa & _np_s_b(x2, w2, q2d, p["sb_margin"])
+            steer = switch | (cycle_end & ~at_rest & sb) | (drifted & sb)
+            to_stage1 = (cycle_end & ~at_rest & ~sb) | (drifted & ~sb)
+            q20 = _np_wrap(x2)
+            Tn = two_dt * np.maximum(1.0, np.rint((1 - p["eta1"]) * _np_wrap(q2d - q20) / (w2 * two_dt)))
+            An = _EIGHT_PI / (N * Tn) * np.sqrt((p["eta2"] - 1) * w2 / (Tn * sincos(2 * q20)[0]))
+            T, A = np.where(steer, Tn, T), np.where(steer, np.minimum(An, p["A_max"]), A)
+            t_c = np.where(steer, t, t_c)
+            n_cycles += steer
+            new_mode = np.where(steer, STEER, mode)
+            new_mode = np.where(cycle_end & at_rest, DONE, np.where(to_stage1, STAGE1, new_mode))
+            t_switch = np.where((mode == STAGE1) & (new_mode == STEER) & np.isnan(t_switch), t, t_switch)
+            mode = new_mode
+            # -- one RK4 step in the new mode (simulation._step)
+            tm, te = t + h2, t + dt
+            a0, a1 = accel(t, tm, x0, x1, w0, w1)
+            a2, tau0, tau1 = _np_pfl(cc[:6], x1, x2, w0, w1, w2, a0, a1, sincos, torques=True)
+            max_tau = np.where(bad, max_tau, np.maximum(max_tau, np.maximum(np.abs(tau0), np.abs(tau1))))
+            y0, y1, y2 = x0 + h2 * w0, x1 + h2 * w1, x2 + h2 * w2
+            yw0, yw1, yw2 = w0 + h2 * a0, w1 + h2 * a1, w2 + h2 * a2
+            b0, b1 = accel(tm, tm, y0, y1, yw0, yw1)
+            b2 = qdd_p(y1, y2, yw0, yw1, yw2, b0, b1)
+            z0, z1, z2 = x0 + h2 * yw0, x1 + h2 * yw1, x2 + h2 * yw2
+            zw0, zw1, zw2 = w0 + h2 * b0, w1 + h2 * b1, w2 + h2 * b2
+            g0, g1 = accel(tm, tm, z0, z1, zw0, zw1)
+            g2 = qdd_p(z1, z2, zw0, zw1, zw2, g0, g1)
+            u0, u1, u2 = x0 + dt * zw0, x1 + dt * zw1, x2 + dt * zw2
+            uw0, uw1, uw2 = w0 + dt * g0, w1 + dt * g1, w2 + dt * g2
+            f0, f1 = accel(te, tm, u0, u1, uw0, uw1)
+            f2 = qdd_p(u1, u2, uw0, uw1, uw2, f0, f1)
+            new = (
+                x0 + h6 * (w0 + 2 * yw0 + 2 * zw0 + uw0),
+                x1 + h6 * (w1 + 2 * yw1 + 2 * zw1 + uw1),
+                x2 + h6 * (w2 + 2 * yw2 + 2 * zw2 + uw2),
+                w0 + h6 * (a0 + 2 * b0 + 2 * g0 + f0),
+                w1 + h6 * (a1 + 2 * b1 + 2 * g1 + f1),
+                w2 + h6 * (a2 + 2 * b2 + 2 * g2 + f2),
+            )
+            x0, x1, x2, w0, w1, w2 = (np.where(bad, old, n) for old, n in zip((x0, x1, x2, w0, w1, w2), new))
+    status = np.select([bad, ~np.isnan(t_conv), np.isnan(t_switch), mode == STEER], [4, 0, 1, 3], default=2)
+    return dict(
+        q=np.stack([x0, x1, x2], 1),
+        qd=np.stack([w0, w1, w2], 1),
+        t1=t1,
+        t_switch=t_switch,
+        t_converged=t_conv,
+        max_abs_tau=max_tau,
+        n_cycles=n_cycles,
+        mode=mode,
+        status=status,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -766,8 +895,9 @@ def measure(
     q0, qd0 = start_states(batch)
     out = dict(machine=cpu_info(), batch=batch, n_steps=n_steps, load_avg=os.getloadavg())
     ns = numpy_steps or max(10, n_steps // 10)
-    run_s = _time(lambda: numpy_stage1(q0, qd0, n_steps=ns, trig=trig), repeats)
-    out["numpy_stage1"] = dict(run_s=run_s, rate=batch * ns / run_s, jit_s=0.0, n_steps=ns)
+    for name, fn in (("numpy_stage1", numpy_stage1), ("numpy_hybrid", numpy_hybrid)):
+        run_s = _time(lambda fn=fn: fn(q0, qd0, n_steps=ns, trig=trig), repeats)
+        out[name] = dict(run_s=run_s, rate=batch * ns / run_s, jit_s=0.0, n_steps=ns)
     if numba is not None:
         out["threads"] = numba.config.NUMBA_NUM_THREADS
         for name, fn in (("numba_stage1", numba_stage1), ("numba_hybrid", numba_hybrid)):

@@ -35,11 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from pmlum_jax import simulation
 from pmlum_jax.cases import PAPER, paper_case
 from pmlum_jax.model import mass_and_bias, preset
 from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_batch
 from pmlum_jax.sweep import run_sweep
 
+from . import hlo
 from ._common import ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser
 
 NAME = "performance"
@@ -194,6 +196,7 @@ BASELINES = {
     "numpy vectorised RK4": (bench_numpy, 4096, 100, 20),
     "scipy solve_ivp loop": (bench_scipy, 4, 1500, 500),
     "numpy unrolled stage 1": (_baseline("numpy_stage1"), 4096, 300, 20),
+    "numpy unrolled full hybrid": (_baseline("numpy_hybrid"), 4096, 150, 20),
 }
 try:  # the optional extra: pip install -e '.[bench]'
     import numba  # noqa: F401
@@ -214,6 +217,58 @@ def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> 
     first, runs = _timed(lambda: jax.block_until_ready(rollout(scn, n)), repeats)
     run_s = float(np.median(runs))
     return dict(compile_s=max(first - run_s, 0.0), run_s=run_s)
+
+
+LEVERS = {  # name: the trace-time settings of pmlum_jax.simulation it stands for
+    "batch-level step (as shipped)": dict(EVENT_LANES=simulation.EVENT_LANES, BATCH_FLAGS=True),
+    "mode update on every row (EVENT_LANES = 0)": dict(EVENT_LANES=0, BATCH_FLAGS=True),
+    "no batch-level skips (BATCH_FLAGS = False)": dict(EVENT_LANES=simulation.EVENT_LANES, BATCH_FLAGS=False),
+    "neither: every row does all the work": dict(EVENT_LANES=0, BATCH_FLAGS=False),
+}
+
+
+def bench_levers(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
+    """float64 throughput with each lever of the batch-level step switched off (a re-trace each)."""
+    rows, shipped = [], {k: getattr(simulation, k) for k in ("EVENT_LANES", "BATCH_FLAGS")}
+    try:
+        for name, settings in LEVERS.items():
+            for k, v in settings.items():
+                setattr(simulation, k, v)
+            jax.clear_caches()
+            rows.append(dict(setting=name, **bench_jax(batch, jnp.float64, n_steps, repeats)))
+    finally:
+        for k, v in shipped.items():
+            setattr(simulation, k, v)
+        jax.clear_caches()
+    df = pd.DataFrame(rows)
+    df["x shipped"] = df["rate"] / df["rate"].iloc[0]
+    return df
+
+
+def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
+    """:func:`analysis.hlo.step_cost` of one device's shard of the batch-4096 bench (float64 and
+    float32) and of the single run (batch 1, no fusion barriers), with the arithmetic rate and
+    the fraction of the AVX arithmetic peak at the measured ``rates`` ({(dtype name, batch): rate})."""
+    ghz = hlo.clock_ghz()
+    rows = []
+    for name, dtype, batch in (("float64", jnp.float64, 4096), ("float32", jnp.float32, 4096), ("float64", None, 1)):
+        if batch == 1:
+            c = paper_case("AAP1", "A")
+            c.pop("meta")
+            cost = hlo.step_cost_single(make_scenario(c.pop("arm"), c.pop("q0"), c.pop("q_d"), **c, dt=1e-3))
+        else:
+            cost = hlo.step_cost(_scenarios(batch // len(jax.devices()), dtype))
+        row = dict(dtype=name, batch=batch, **{k: f"{lo:.4g} - {hi:.4g}" for k, (lo, hi) in cost.row().items()})
+        rate = rates.get((name, batch))
+        if rate and ghz:
+            lo, hi = cost.row()["arithmetic element-ops"]
+            peak = hlo.peak_flops(min(cores, batch), ghz, lanes=4 if name == "float64" else 8)
+            row["arith op/s"] = f"{rate * lo:.3g} - {rate * hi:.3g}"
+            row["of AVX peak"] = f"{rate * lo / peak:.0%} - {rate * hi / peak:.0%}"
+            lo_b, hi_b = cost.row()["bytes"]
+            row["GB/s moved"] = f"{rate * lo_b / 1e9:.3g} - {rate * hi_b / 1e9:.3g}"
+        rows.append(row)
+    return pd.DataFrame(rows), ghz
 
 
 def sweep_definition(rows: int, t_final: float, chunk_size: int = 2048) -> dict:
@@ -268,10 +323,14 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
     for name in BASELINES:
         df[f"x {name}"] = df["rate"] / ref[name]
     extra = {"numpy baseline model vs pmlum_jax.model (max abs diff)": check_numpy_model()}
+    rates = {(i.split()[-1], b): v for (i, b), v in df.set_index(["impl", "batch"])["rate"].items() if "jax" in i}
     if not quick:
         single = bench_single(150.0, repeats=repeats)
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"] = single["compile_s"]
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
+        rates[("float64", 1)] = 150_000 / single["run_s"]
+        extra["levers"] = bench_levers(4096, steps, repeats)
+    extra["step cost"], extra["clock GHz"] = bench_step_cost(rates, os.cpu_count() or 1)
     n_rows, horizon, chunk = (16, 2.0, 8) if quick else (10_000, 150.0, 2048)
     t = time.perf_counter()
     out = run_sweep(sweep_definition(n_rows, horizon, chunk), progress=False)
@@ -281,6 +340,25 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
         extra["peak RSS of a 100000-row sweep: MB"] = peak_memory_mb(100_000)
     extra["devices"] = [str(d) for d in jax.devices()]
     return df, extra
+
+
+def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
+    """The measured figures next to the targets (float64, batch 4096, the same run)."""
+    r = df.set_index(["impl", "batch"])["rate"]
+    jax64 = r[("jax float64", 4096)]
+    comp = df[(df["impl"] == "jax float64") & (df["batch"] == 4096)]["compile_s"].iloc[0]
+    sweep = next(v for k, v in extra.items() if k.startswith("sweep 10000"))
+    single = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"]
+    rows = [
+        ("x numba prange full hybrid", jax64 / r[("numba prange full hybrid", 4096)], ">= 1.5"),
+        ("x numba prange stage 1", jax64 / r[("numba prange stage 1", 4096)], ">= 1.0"),
+        ("x numpy unrolled full hybrid", jax64 / r[("numpy unrolled full hybrid", 4096)], ">= 10"),
+        ("float32 / float64", r[("jax float32", 4096)] / jax64, ">= 1.8"),
+        ("compile s, batch 4096", comp, "<= 3"),
+        ("one 150 s run at dt 1 ms, s after compile", single, "<= 0.3"),
+        ("10 000-row 150 s sweep, s wall with compile", sweep, "<= 15"),
+    ]
+    return pd.DataFrame(rows, columns=["figure", "measured", "target"])
 
 
 def _v(v) -> str:
@@ -316,11 +394,14 @@ def main(argv=None) -> dict:
         "",
         "What is measured: the full two-stage AAP1 closed loop (stage 1, switching, steering with sb_margin = 0.3 "
         "and link-m feedback; random initial angles) through `pmlum_jax.rollout_batch`, in trajectory-steps per "
-        f"second, compile time apart, median of {a.repeats} runs; against a NumPy RK4 vectorised over the batch "
-        "on the same plant and stage-1 PFL controller (without the switching logic and the steering input, so "
-        "it does less work per step) and a SciPy `solve_ivp` (RK45, rtol 1e-8) loop per trajectory on the "
-        "same stage-1 closed loop, counted in equivalent steps of dt = 10 ms. These machines "
-        "are shared and noisy: `spread` is the slowest over the fastest of the timed repeats; other "
+        f"second, compile time apart, median of {a.repeats} runs, against baselines run in the same process: "
+        "the loops a good engineer would write (`analysis/baselines.py`, each checked against the engine in "
+        "`tests/test_baselines.py`): NumPy over the batch with the closed form unrolled into (B,) vectors "
+        "(stage 1, and the full hybrid controller with switching, steering, link-m feedback and the same "
+        "metrics), Numba `@njit(parallel=True)` with `prange` over trajectories (the same two); and two older, weaker "
+        "ones kept for continuity: a NumPy RK4 with `einsum` over (B, n, n) (stage 1) and a SciPy `solve_ivp` "
+        "(RK45, rtol 1e-8) loop per trajectory (stage 1, counted in equivalent steps of dt = 10 ms). These "
+        "machines are shared and noisy: `spread` is the slowest over the fastest of the timed repeats; other "
         "processes on the machine slow whole runs down alike, which no spread shows, so compare rows of one run "
         "only.",
         "",
@@ -339,7 +420,34 @@ def main(argv=None) -> dict:
         )
         + " (the Numba loops need the `bench` extra).",
     ]
+    tables = {k: extra.pop(k) for k in ("levers", "step cost") if k in extra}
+    if not a.quick:
+        lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
+    if "levers" in tables:
+        lines += [
+            "",
+            "## What each lever of the step buys",
+            "",
+            "The full hybrid at batch 4096, float64, with the batch-level step's levers switched off one at a time "
+            "(trace-time settings of `pmlum_jax/simulation.py`; every setting gives the same bits, "
+            "`tests/test_events.py`):",
+            "",
+            md(tables["levers"].rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)"})),
+        ]
+    lines += [
+        "",
+        "## Where the time goes",
+        "",
+        "Read from the HLO XLA compiles for one device's shard (`analysis/hlo.py`): kernels (fusions and other "
+        "non-trivial instructions) per step, element-ops (arithmetic, comparisons, selects inside them, "
+        "recomputation included) and bytes read and written by the kernels, per trajectory-step. A conditional "
+        "runs one branch, so each count is the range from the cheapest to the dearest branch of every one. "
+        "The peak assumes 2 vector add/multiply ports of 4 float64 (8 float32) lanes per core at the clock "
+        f"measured by a dependent integer chain ({_v(extra.get('clock GHz'))} GHz); XLA is held to AVX without FMA.",
+        "",
+        md(tables["step cost"]),
+    ]
     notes = []
     if ("jax float64", 1) in r.index:
         notes.append(

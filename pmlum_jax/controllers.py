@@ -36,6 +36,13 @@ class SteerState(NamedTuple):
     gain: jnp.ndarray  # measured / predicted velocity change, learned over cycles (§7.5)
 
 
+def when(flag, compute, skipped):
+    """``compute()``, or ``skipped`` (what it would give) where the batch-level ``flag`` is
+    False: a ``lax.cond``, so the work is skipped for the whole batch; ``flag`` True (Python):
+    just ``compute()``."""
+    return compute() if flag is True else jax.lax.cond(flag, compute, lambda: skipped)
+
+
 def wrap(a):
     """Angle wrapped to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
@@ -164,7 +171,7 @@ def active_accel(cp: ControlParams, st: SteerState, t, q, qd, q_d, t_piece=None,
         fb = cp.link_m_feedback * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
         return jnp.where((st.mode == STEER) | (st.mode == APPROACH), u + fb, v[m - 1])
 
-    last = cycle_input() if steering is True else jax.lax.cond(steering, cycle_input, lambda: v[m - 1])
+    last = when(steering, cycle_input, v[m - 1])
     return [v[j] for j in range(m - 1)] + [last]
 
 
@@ -332,9 +339,7 @@ def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     approach_on = cp.approach > 0
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
-    push, dv = jax.lax.cond(
-        approaching, lambda: approach_push(cp, q2, v, q2d), lambda: (jnp.zeros((), bool), jnp.zeros_like(v))
-    )
+    push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d), (jnp.zeros((), bool), jnp.zeros_like(v)))
     approach = (st.mode == STAGE1) & sa & ~switch & approach_on & push
     steer_end = cycle_end & (st.mode == STEER)
     at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)

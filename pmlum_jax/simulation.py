@@ -93,30 +93,38 @@ class Flags(NamedTuple):
     observing: jnp.ndarray  # some trajectory runs the disturbance observer (dob_tau > 0)
 
 
-def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags: Flags):
+def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags: Flags, full=True):
     """Closed loop at one state: ``(qdd, tau_a, v, M_ctrl)``.
 
     ``v`` are the commanded active accelerations, ``tau_a`` the PFL torques that realise them
     on the controller's model minus the observer's estimate ``d_hat`` (§7.3), ``M_ctrl`` the
-    controller's mass matrix (nested lists).
+    controller's mass matrix (nested lists). ``full`` False: only ``qdd`` will be used (the
+    RK4 stages after the first), so with the exact model only the passive row of ``M`` and
+    ``H`` is computed, and all of ``M`` only in the branch that adds a disturbance.
     """
     q, qd = x
     v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid, flags.steering)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     n = q.shape[0]
     v, trig = materialize((v, relative_trig(q)), token)
-    M, H = materialize(mass_bias_terms(scn.arm, q, qd, trig), token)
+    M, H = mass_bias_terms(scn.arm, q, qd, trig)
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque
         # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat),
         # exactly 0 without either (then skipped).
+        if full:
+            M, H = materialize((M, H), token)
+        else:
+            M[-1], H[-1] = materialize((M[-1], H[-1]), token)
         M_ctrl = M
         tau_a, qdd_p = C.pfl(M, H, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         r = [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]]
-        extra = _unless(flags.disturbed, lambda: solve_terms(M, r), [jnp.zeros_like(qdd_p)] * n)
+        M_all = (lambda: M) if full else (lambda: mass_bias_terms(scn.arm, q, qd, trig)[0])
+        extra = C.when(flags.disturbed, lambda: solve_terms(M_all(), r), [jnp.zeros_like(qdd_p)] * n)
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
+        M, H = materialize((M, H), token)
         M_ctrl, H_ctrl = materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig), token)
         tau_a, _ = C.pfl(M_ctrl, H_ctrl, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
@@ -125,13 +133,8 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
     return materialize(qdd, token), tau_a, v, M_ctrl
 
 
-def _unless(flag, compute, skipped):
-    """``compute()``, or ``skipped`` (what it would give) where the batch-level ``flag`` is False."""
-    return compute() if flag is True else jax.lax.cond(flag, compute, lambda: skipped)
-
-
 def _vector_field(t, x, *args):
-    return x[1], _dynamics(t, x, *args)[0]
+    return x[1], _dynamics(t, x, *args, full=False)[0]
 
 
 def controller_arm(scn: Scenario) -> Arm:
@@ -200,7 +203,18 @@ def _init(scn: Scenario) -> Carry:
     )
 
 
-EVENT_LANES = 16  # per device: lanes whose mode update is computed apart (:func:`_on_event_lanes`)
+# Trace-time settings of the batch-level step (a re-trace, e.g. after jax.clear_caches(), applies
+# a change); they change the work done, never a result. EVENT_LANES: per device, the rows whose
+# mode update is computed apart (:func:`_on_event_lanes`; 0: every row, every step). BATCH_FLAGS
+# False: no work is skipped by the :class:`Flags` (every row does all of it, as alone in a batch
+# that needs everything).
+EVENT_LANES = 16
+BATCH_FLAGS = True
+
+
+def _any(x):
+    """The batch-level flag "``x`` holds for some row", or True without :data:`BATCH_FLAGS`."""
+    return jnp.any(x) if BATCH_FLAGS else True
 
 
 def _on_event_lanes(f, mask, keep, *args):
@@ -213,6 +227,8 @@ def _on_event_lanes(f, mask, keep, *args):
     """
     B = mask.shape[0]
     K = min(EVENT_LANES, B)
+    if K == 0:
+        return jax.vmap(f)(*args)
     idx = jnp.nonzero(mask, size=K, fill_value=B)[0]  # B: a padding slot, dropped on the way back
 
     def few():
@@ -249,10 +265,10 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     t = k * scn.dt
     cp, arm = scn.ctrl, controller_arm(scn)
     ev = jax.vmap(_state_events)(scn, c, t)
-    was_cycling = jnp.any(_cycling(c.steer))
-    observing = jnp.any(cp.dob_tau > 0)
-    d_hat = _unless(observing, lambda: jax.vmap(_observe, (0, 0, None, None))(scn, c, k, was_cycling), c.d_hat)
-    approaching = jnp.any(cp.approach > 0)
+    was_cycling = _any(_cycling(c.steer))
+    observing = _any(cp.dob_tau > 0)
+    d_hat = C.when(observing, lambda: jax.vmap(_observe, (0, 0, None, None))(scn, c, k, was_cycling), c.d_hat)
+    approaching = _any(cp.approach > 0)
     events = jax.vmap(C.mode_events, (0,) * 9 + (None,))(
         arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
     )
@@ -260,8 +276,8 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
         C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events
     )
     flags = Flags(
-        steering=jnp.any(_cycling(st)),
-        disturbed=jnp.any(scn.dist != 0) | jnp.any(d_hat != 0),
+        steering=_any(_cycling(st)),
+        disturbed=_any(scn.dist != 0) | _any(d_hat != 0),
         observing=observing,
     )
     return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, 0, None, None))(
@@ -302,7 +318,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, fla
         d_hat=d_hat,
         qd_prev=c.qd[:m],
         v_prev=jnp.stack(v),
-        S_prev=_unless(flags.observing, lambda: jnp.stack([jnp.stack(r) for r in C.schur_active(M_ctrl)]), c.S_prev),
+        S_prev=C.when(flags.observing, lambda: jnp.stack([jnp.stack(r) for r in C.schur_active(M_ctrl)]), c.S_prev),
         Mp_prev=jnp.stack(M_ctrl[-1]),
     )
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None

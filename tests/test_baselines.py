@@ -76,9 +76,9 @@ def test_numba_stage1_matches_engine(states, jax_stage1, trig):
         np.testing.assert_array_equal(qd, jax_stage1[1])
 
 
-def _compare_hybrid(q0, qd0, n_steps, trig="libm", **ctrl):
+def _compare_hybrid(q0, qd0, n_steps, trig="libm", fn=bl.numba_hybrid, **ctrl):
     met = jax.tree.map(np.asarray, rollout_batch(bl.jax_scenario(q0, qd0, **ctrl), n_steps))
-    got = bl.numba_hybrid(q0, qd0, n_steps=n_steps, trig=trig, **ctrl)
+    got = fn(q0, qd0, n_steps=n_steps, trig=trig, **ctrl)
     for k in METRICS:
         np.testing.assert_array_equal(got[k], met[k], err_msg=k)  # NaN-equal
     np.testing.assert_allclose(got["max_abs_tau"], met["max_abs_tau"], rtol=1e-9, atol=0)
@@ -100,6 +100,23 @@ def test_numba_hybrid_matches_engine_on_every_transition():
     met, _ = _compare_hybrid(q0, qd0, 15000, stop_q=1e-4, stop_v=1e-4, tol_q=1e-4, tol_v=1e-4)
     statuses = set(np.asarray(met["status"]).tolist())
     assert {0, 1, 2, 3} <= statuses  # converged, not_switched, steering_failed, timeout
+
+
+def test_numpy_hybrid_matches_engine(states):
+    """The NumPy full hybrid on the bench's scenario, 150 s (libm trig: agrees but for last bits)."""
+    met, got = _compare_hybrid(*states, 15000, fn=bl.numpy_hybrid)
+    assert np.isfinite(met["t_switch"]).sum() >= 20 and met["n_cycles"].max() >= 5
+
+
+def test_numpy_hybrid_engine_trig_on_every_transition():
+    """With the engine's sincos the NumPy full hybrid gives the engine's bits through DONE,
+    its re-steer and the fallback to STAGE1."""
+    q0, qd0 = bl.start_states(B, seed=1, noise=0.5)
+    ctrl = dict(stop_q=1e-4, stop_v=1e-4, tol_q=1e-4, tol_v=1e-4)
+    met, got = _compare_hybrid(q0, qd0, 15000, trig="engine", fn=bl.numpy_hybrid, **ctrl)
+    assert {0, 1, 2, 3} <= set(np.asarray(met["status"]).tolist())
+    np.testing.assert_array_equal(got["max_abs_tau"], met["max_abs_tau"])
+    np.testing.assert_array_equal(np.abs(_wrap(got["q"] - bl.Q_D)), met["final_q_error"])
 
 
 def _wrap(a):  # controllers.wrap in NumPy, the same operations

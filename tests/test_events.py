@@ -39,24 +39,24 @@ def _mixed_rows():
     return exact, modelled
 
 
-def _run(scns, lanes):
-    """The batched rollout with an event capacity of ``lanes`` (a fresh trace)."""
-    old, S.EVENT_LANES = S.EVENT_LANES, lanes
-    try:
-        run = jax.jit(partial(S._run, n_steps=N_STEPS, record=False, token=None))
-        return jax.tree.map(np.asarray, run(S.stack(scns))[0])
-    finally:
-        S.EVENT_LANES = old
+def _run(scns, lanes, flags, monkeypatch):
+    """The batched rollout with an event capacity of ``lanes`` and ``BATCH_FLAGS = flags`` (a fresh trace)."""
+    monkeypatch.setattr(S, "EVENT_LANES", lanes)
+    monkeypatch.setattr(S, "BATCH_FLAGS", flags)
+    run = jax.jit(partial(S._run, n_steps=N_STEPS, record=False, token=None))
+    return jax.tree.map(np.asarray, run(S.stack(scns))[0])
 
 
-@pytest.mark.parametrize("lanes", [1, 16])
-def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes):
-    """With capacity 1 most event steps take the every-row branch, with 16 the compacted one."""
+@pytest.mark.parametrize("lanes, flags", [(0, False), (1, True), (16, True)])
+def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes, flags, monkeypatch):
+    """Capacity 0 and no flags: every row does all the work (the reference); capacity 1: most
+    event steps take the every-row branch; 16: the compacted one. The single runs skip what
+    their own row does not need."""
     for scns in _mixed_rows():
-        batch = _run(scns, lanes)
+        singles = [jax.tree.map(np.asarray, S.rollout(scn, N_STEPS)[0]) for scn in scns]  # default settings
+        batch = _run(scns, lanes, flags, monkeypatch)
         assert batch["n_cycles"].max() > 0  # the batch steers: events happened
-        for i, scn in enumerate(scns):
-            single = jax.tree.map(np.asarray, S.rollout(scn, N_STEPS)[0])
+        for i, single in enumerate(singles):
             for k, v in single.items():
                 np.testing.assert_array_equal(batch[k][i], v, err_msg=f"row {i} {k}")
 
