@@ -271,6 +271,42 @@ def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
     return pd.DataFrame(rows), ghz
 
 
+ISAS = ("AVX", "AVX2", "AVX512", None)  # --xla_cpu_max_isa values; None: what the CPU offers
+
+
+def _isa_probe(batch: int, n_steps: int, repeats: int) -> dict:
+    """In this process (its XLA flags): the float64 rate at ``batch``, and whether three rows give
+    the same bits at batch ``batch``, in a batch of 5 and alone (150 s of the bench's scenario)."""
+    r = bench_jax(batch, jnp.float64, n_steps, repeats)
+    scn = _scenarios(batch, jnp.float64)
+    big = rollout_batch(scn, 15000)
+    small = rollout_batch(jax.tree.map(lambda x: x[:5], scn), 15000)
+    alone = [rollout(jax.tree.map(lambda x, i=i: x[i], scn), 15000)[0] for i in range(3)]
+    same = all(
+        np.array_equal(np.asarray(big[k][i]), np.asarray(v), equal_nan=True)
+        and np.array_equal(np.asarray(small[k][i]), np.asarray(v), equal_nan=True)
+        for i in range(3)
+        for k, v in alone[i].items()
+    )
+    return dict(rate=r["rate"], compile_s=r["compile_s"], rows_reproducible=same)
+
+
+def bench_isa(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
+    """The price of the ISA cap: :func:`_isa_probe` in a fresh process per ``--xla_cpu_max_isa``."""
+    rows = []
+    for isa in ISAS:
+        flags = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        flags += f" --xla_cpu_max_isa={isa}" if isa else ""
+        env = dict(os.environ, PMLUM_JAX_XLA_FLAGS="0", XLA_FLAGS=flags)
+        code = f"import json, analysis.bench as b; print(json.dumps(b._isa_probe({batch}, {n_steps}, {repeats})))"
+        run = dict(capture_output=True, text=True, check=True, cwd=ROOT, env=env)
+        out = subprocess.run([sys.executable, "-c", code], **run)
+        rows.append(dict(max_isa=isa or "(none: the CPU's)", **json.loads(out.stdout.strip().splitlines()[-1])))
+    df = pd.DataFrame(rows)
+    df["x AVX"] = df["rate"] / df["rate"].iloc[0]
+    return df
+
+
 def sweep_definition(rows: int, t_final: float, chunk_size: int = 2048) -> dict:
     return {
         "name": "bench",
@@ -330,6 +366,7 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
         extra["levers"] = bench_levers(4096, steps, repeats)
+        extra["isa"] = bench_isa(4096, steps, repeats)
     extra["step cost"], extra["clock GHz"] = bench_step_cost(rates, os.cpu_count() or 1)
     n_rows, horizon, chunk = (16, 2.0, 8) if quick else (10_000, 150.0, 2048)
     t = time.perf_counter()
@@ -420,7 +457,7 @@ def main(argv=None) -> dict:
         )
         + " (the Numba loops need the `bench` extra).",
     ]
-    tables = {k: extra.pop(k) for k in ("levers", "step cost") if k in extra}
+    tables = {k: extra.pop(k) for k in ("levers", "isa", "step cost") if k in extra}
     if not a.quick:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
@@ -434,6 +471,17 @@ def main(argv=None) -> dict:
             "`tests/test_events.py`):",
             "",
             md(tables["levers"].rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)"})),
+        ]
+    if "isa" in tables:
+        lines += [
+            "",
+            "## The price of bitwise-reproducible rows",
+            "",
+            "`import pmlum_jax` caps XLA at AVX without FMA (`pmlum_jax/host.py`). Each row below is a fresh "
+            "process with another cap: the float64 rate at batch 4096, and whether three rows of the bench give "
+            "the same bits in that batch, in a batch of 5 and alone (150 s each).",
+            "",
+            md(tables["isa"]),
         ]
     lines += [
         "",

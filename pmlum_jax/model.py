@@ -169,11 +169,6 @@ def _prefix_sums(xs):
     return out
 
 
-def _absolute_trig(q):
-    th = jnp.cumsum(q)
-    return jnp.sin(th), jnp.cos(th)
-
-
 def mass_and_bias(arm: Arm, q, qd):
     """``(M(q), H(q, qd))`` as arrays of shapes (n, n) and (n,)."""
     M, H = mass_bias_terms(arm, q, qd)
@@ -254,9 +249,14 @@ def kinetic_energy(arm: Arm, q, qd):
 
 
 def endpoint(arm: Arm, q):
-    """Endpoint ``(x, y) = sum_i L_i (sin theta_i, cos theta_i)`` (paper eq. 4), shape (2,)."""
-    s, c = _absolute_trig(q)
-    return jnp.stack([arm.L @ s, arm.L @ c])
+    """Endpoint ``(x, y) = sum_i L_i (sin theta_i, cos theta_i)`` (paper eq. 4), shape (2,).
+
+    Unrolled, with :func:`~pmlum_jax.trig.sincos`: elementwise operations only, which round
+    alike whatever the batch (a ``dot`` and XLA's ``sin`` do not).
+    """
+    n = q.shape[0]
+    s, c = zip(*(sincos(th) for th in _prefix_sums([q[i] for i in range(n)])))
+    return jnp.stack([sum(arm.L[i] * s[i] for i in range(n)), sum(arm.L[i] * c[i] for i in range(n))])
 
 
 class PVP(NamedTuple):

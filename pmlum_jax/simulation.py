@@ -1,10 +1,16 @@
-"""One closed-loop trajectory of the two-stage controller, as a pure ``lax.scan``.
+"""The closed loop of the two-stage controller, as a pure ``lax.scan`` over a batch.
 
-A :class:`Scenario` holds everything a trajectory depends on as arrays, so ``jax.vmap`` over
-a batch of scenarios gives a whole sweep from one compiled function. The number of links
-(array shapes) and the number of steps are static and trigger a recompile when changed.
-Metrics are accumulated in the scan carry, so a rollout without ``record`` stores nothing
-per step and its memory is flat in the horizon.
+A :class:`Scenario` holds everything a trajectory depends on as arrays, so a batch of
+scenarios (a leading axis on every leaf) is a whole sweep for one compiled function. The
+number of links (array shapes) and the number of steps are static and trigger a recompile
+when changed. Metrics are accumulated in the scan carry, so a rollout without ``record``
+stores nothing per step and its memory is flat in the horizon.
+
+Each step works on the whole batch (:func:`_step`): the per-trajectory physics and control
+are ``vmap``-ed, the mode update is computed only on the rows that have an event that step
+(:func:`_on_event_lanes`), and work no row of the batch needs is skipped (:class:`Flags`).
+Neither changes a row's arithmetic: a row gives the same bits alone (:func:`rollout`, a batch
+of one), in any batch (:func:`rollout_batch`) and under ``jax.vmap`` of :func:`rollout`.
 """
 
 from __future__ import annotations
@@ -343,7 +349,8 @@ def metrics(scn: Scenario, c: Carry) -> dict:
     """
     err = C.wrap(c.q - scn.q_d)
     target_xy = endpoint(controller_arm(scn), scn.q_d)
-    ep_err = jnp.linalg.norm(endpoint(scn.arm, c.q) - target_xy)
+    dx, dy = endpoint(scn.arm, c.q) - target_xy
+    ep_err = jnp.sqrt(dx * dx + dy * dy)
     status = jnp.select(
         [c.diverged, ~jnp.isnan(c.t_converged), jnp.isnan(c.t_switch), c.steer.mode == C.STEER], [4, 0, 1, 3], default=2
     )

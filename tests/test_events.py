@@ -69,3 +69,27 @@ def test_event_lanes_branches(monkeypatch):
         mask = jnp.zeros(10, bool).at[jnp.asarray(list(lanes), int)].set(True)
         got = S._on_event_lanes(lambda x, flag: jnp.where(flag, -x, x), mask, keep, keep, mask)
         np.testing.assert_array_equal(got, np.where(mask, -keep, keep))
+
+
+def test_vmap_of_rollout_equals_rollout_batch():
+    """Under vmap the batch-level branches become selects: still every row's bits."""
+    scns = _mixed_rows()[0]
+    batch = S.stack(scns)
+    by_vmap = jax.vmap(lambda s: S.rollout(s, 600)[0])(batch)
+    direct = S.rollout_batch(batch, 600)
+    for k, v in direct.items():
+        np.testing.assert_array_equal(np.asarray(by_vmap[k]), np.asarray(v), err_msg=k)
+
+
+def test_metrics_bits_do_not_depend_on_the_batch():
+    """Every metric of a row is the same in a batch of 4096 and alone; the endpoint error was
+    not (XLA's dot, sin and norm round differently in large batches; the unrolled form does not)."""
+    rng = np.random.default_rng(0)
+    base = pj.make_scenario(pj.preset("AAP1"), QD, QD, dt=0.02)
+    scn = jax.tree.map(lambda x: jnp.broadcast_to(x, (4096,) + x.shape) + 0, base)
+    scn = scn._replace(q0=scn.q0 + jnp.asarray(rng.normal(0, 0.3, (4096, 3))))
+    batch = jax.tree.map(np.asarray, S.rollout_batch(scn, 20))
+    for i in (0, 1, 4095):
+        single = S.rollout(jax.tree.map(lambda x, i=i: x[i], scn), 20)[0]
+        for k, v in single.items():
+            np.testing.assert_array_equal(batch[k][i], np.asarray(v), err_msg=f"row {i} {k}")
