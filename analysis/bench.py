@@ -228,19 +228,47 @@ LEVERS = {  # name: the trace-time settings of pmlum_jax.simulation it stands fo
 
 
 def bench_levers(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
-    """float64 throughput with each lever of the batch-level step switched off (a re-trace each)."""
-    rows, shipped = [], {k: getattr(simulation, k) for k in ("EVENT_LANES", "BATCH_FLAGS")}
+    """float64 throughput with each lever of the batch-level step switched off: one executable
+    per setting (a re-trace each), timed in turns so that a change of the machine's load hits
+    every setting alike; median of ``repeats`` turns."""
+    scn = _scenarios(batch, jnp.float64)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
+    scn = jax.device_put(scn, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rows")))
+    token = jnp.ones((), jnp.int32)
+    shipped = {k: getattr(simulation, k) for k in ("EVENT_LANES", "BATCH_FLAGS")}
+    compiled, compile_s = {}, {}
     try:
         for name, settings in LEVERS.items():
             for k, v in settings.items():
                 setattr(simulation, k, v)
             jax.clear_caches()
-            rows.append(dict(setting=name, **bench_jax(batch, jnp.float64, n_steps, repeats)))
+            t = time.perf_counter()
+            compiled[name] = simulation._rollout_batch.lower(scn, n_steps, False, token, mesh).compile()
+            compile_s[name] = time.perf_counter() - t
     finally:
         for k, v in shipped.items():
             setattr(simulation, k, v)
         jax.clear_caches()
-    df = pd.DataFrame(rows)
+    runs = {name: [] for name in compiled}
+    for fn in compiled.values():
+        jax.block_until_ready(fn(scn, token))  # warm up
+    for _ in range(repeats):
+        for name, fn in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(scn, token))
+            runs[name].append(time.perf_counter() - t)
+    df = pd.DataFrame(
+        [
+            dict(
+                setting=name,
+                compile_s=compile_s[name],
+                run_s=float(np.median(r)),
+                rate=batch * n_steps / float(np.median(r)),
+                spread=max(r) / min(r),
+            )
+            for name, r in runs.items()
+        ]
+    )
     df["x shipped"] = df["rate"] / df["rate"].iloc[0]
     return df
 
@@ -365,7 +393,7 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"] = single["compile_s"]
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
-        extra["levers"] = bench_levers(4096, steps, repeats)
+        extra["levers"] = bench_levers(4096, steps, 2 * repeats + 1)
         extra["isa"] = bench_isa(4096, steps, repeats)
     extra["step cost"], extra["clock GHz"] = bench_step_cost(rates, os.cpu_count() or 1)
     n_rows, horizon, chunk = (16, 2.0, 8) if quick else (10_000, 150.0, 2048)
