@@ -86,7 +86,7 @@ def test_simulate_horizon_not_whole_steps_is_refused(tmp_path, capsys):
 # ----------------------------------------------------------------------------- sweep: Ctrl-C, files
 
 
-def _sweep_file(tmp_path, n_rows=64, extra=""):
+def _sweep_file(tmp_path, n_rows=64, extra="", t_final=30.0):
     path = tmp_path / "s.toml"
     path.write_text(f"""
 name = "interrupt"
@@ -97,7 +97,7 @@ sb_margin = 0.3
 link_m_feedback = true
 [run]
 dt = 0.02
-t_final = 30.0
+t_final = {t_final}
 chunk_size = 8
 samples = {n_rows}
 [axes.qd0_3]
@@ -109,7 +109,7 @@ uniform = [-0.05, 0.05]
 def test_sweep_ctrl_c_stops_cleanly_and_resumes(tmp_path):
     from pmlum_jax.sweep import load_results, run_sweep
 
-    path = _sweep_file(tmp_path)
+    path = _sweep_file(tmp_path, t_final=300.0)  # chunks long enough for the signal to land mid-sweep
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "pmlum_jax", "sweep", str(path), "--out", str(out), "--no-progress"],
