@@ -109,7 +109,7 @@ uniform = [-0.05, 0.05]
 def test_sweep_ctrl_c_stops_cleanly_and_resumes(tmp_path):
     from pmlum_jax.sweep import load_results, run_sweep
 
-    path = _sweep_file(tmp_path, t_final=300.0)  # chunks long enough for the signal to land mid-sweep
+    path = _sweep_file(tmp_path, t_final=1000.0)  # chunks long enough for the signal to land mid-sweep
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "pmlum_jax", "sweep", str(path), "--out", str(out), "--no-progress"],
@@ -117,13 +117,16 @@ def test_sweep_ctrl_c_stops_cleanly_and_resumes(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        # a child of a background job inherits SIGINT ignored, and Python then installs no handler
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "chunks").glob("chunk_*.parquet")):
         time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
+    done = len(list((out / "chunks").glob("chunk_*.parquet")))
+    assert proc.returncode == 130, f"exit {proc.returncode}, {done} of 8 chunks written; stderr: {err}"
     lines = err.splitlines()
     assert len(lines) == 1, err  # no traceback
     manifest = json.loads((out / "manifest.json").read_text())
