@@ -235,9 +235,9 @@ def _on_event_lanes(f, mask, keep, *args):
     K = min(EVENT_LANES, B)
     if K == 0:
         return jax.vmap(f)(*args)
-    idx = jnp.nonzero(mask, size=K, fill_value=B)[0]  # B: a padding slot, dropped on the way back
 
     def few():
+        idx = jnp.nonzero(mask, size=K, fill_value=B)[0]  # B: a padding slot, dropped on the way back
         out = jax.vmap(f)(*jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), args))
         return jax.tree.map(lambda k, o: k.at[idx].set(o, mode="drop"), keep, out)
 
