@@ -146,14 +146,12 @@ def clock_ghz(n: int = 20_000_000) -> float | None:
         return x
 
     chain(np.uint64(1), 10)
-    best = min(_timed(lambda: chain(np.uint64(1), n)) for _ in range(5))
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        chain(np.uint64(1), n)
+        best = min(best, time.perf_counter() - t)
     return 6 * n / best / 1e9
-
-
-def _timed(fn) -> float:
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
 
 
 def peak_flops(cores: int, ghz: float, lanes: int = 4, ports: int = 2) -> float:

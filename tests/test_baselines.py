@@ -116,12 +116,7 @@ def test_numpy_hybrid_engine_trig_on_every_transition():
     met, got = _compare_hybrid(q0, qd0, 15000, trig="engine", fn=bl.numpy_hybrid, **ctrl)
     assert {0, 1, 2, 3} <= set(np.asarray(met["status"]).tolist())
     np.testing.assert_array_equal(got["max_abs_tau"], met["max_abs_tau"])
-    np.testing.assert_array_equal(np.abs(_wrap(got["q"] - bl.Q_D)), met["final_q_error"])
-
-
-def _wrap(a):  # controllers.wrap in NumPy, the same operations
-    r = np.fmod(np.pi - a, 2 * np.pi)
-    return np.pi - np.where((r != 0) & (r < 0), r + 2 * np.pi, r)
+    np.testing.assert_array_equal(np.abs(bl._np_wrap(got["q"] - bl.Q_D)), met["final_q_error"])
 
 
 def test_numba_hybrid_engine_trig_is_bitwise(states):
@@ -130,7 +125,7 @@ def test_numba_hybrid_engine_trig_is_bitwise(states):
     pytest.importorskip("numba")
     met, got = _compare_hybrid(*states, 15000, trig="engine")
     np.testing.assert_array_equal(got["max_abs_tau"], met["max_abs_tau"])
-    np.testing.assert_array_equal(np.abs(_wrap(got["q"] - bl.Q_D)), met["final_q_error"])
+    np.testing.assert_array_equal(np.abs(bl._np_wrap(got["q"] - bl.Q_D)), met["final_q_error"])
 
 
 def test_measure_smoke():
