@@ -43,6 +43,15 @@ def when(flag, compute, skipped):
     return compute() if flag is True else jax.lax.cond(flag, compute, lambda: skipped)
 
 
+def every(x):
+    """``jnp.all(x)`` over the (short, static) first axis, unrolled into ``&``: XLA on CPU
+    runs a small reduction as a scalar loop per row, about 10x the cost of the fused ``&``."""
+    out = x[0]
+    for i in range(1, x.shape[0]):
+        out = out & x[i]
+    return out
+
+
 def wrap(a):
     """Angle wrapped to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
@@ -78,7 +87,7 @@ def stage1_accel(cp: ControlParams, q, qd, q_d):
 
 def s_a(cp: ControlParams, q, qd, q_d):
     """Switching condition S_a (eq. 21): every active ``|q_i - q_id| <= e1`` and ``|qd_i| <= e2``."""
-    return jnp.all(jnp.abs(q[:-1] - q_d[:-1]) <= cp.e1) & jnp.all(jnp.abs(qd[:-1]) <= cp.e2)
+    return every(jnp.abs(q[:-1] - q_d[:-1]) <= cp.e1) & every(jnp.abs(qd[:-1]) <= cp.e2)
 
 
 def closed_form_t1(e0, ed0, P, D, e1, e2, dt, t_max):

@@ -6,6 +6,12 @@
   executor; the steering cycles amplify last-bit differences into different trajectories.
 - ``XLA_FLAGS += --xla_force_host_platform_device_count=<cores>``: one XLA CPU device per core,
   so batches shard across the cores (XLA runs one device's elementwise loops on one thread).
+- ``XLA_FLAGS += --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10^15``:
+  XLA on CPU then compiles a whole ``while`` loop (a rollout's ``scan``) as one function
+  instead of dispatching each kernel of its body on its own (about 60 ns each, a hundred or
+  more per step). One 150 s run at dt 1 ms took 0.1 s instead of 1.4 s, batch 4096 ran about
+  25 % faster, with the same bits. Loops holding a scatter, sort or custom call are not
+  eligible, so the engine uses none (docs/performance.md).
 - ``jax_enable_x64 = True``: float64 by default, for the physics.
 
 The flags take effect only if JAX's CPU backend is not yet initialised when pmlum_jax is
@@ -20,6 +26,7 @@ import os
 import platform
 
 _APPLIED: dict = {}
+SMALL_LOOP_BYTES = 10**15  # no rollout is that large: every eligible loop is compiled whole
 
 
 def apply_on_import() -> None:
@@ -29,6 +36,8 @@ def apply_on_import() -> None:
         flags = os.environ.get("XLA_FLAGS", "")
         if platform.machine().lower() in ("x86_64", "amd64") and "xla_cpu_max_isa" not in flags:
             added.append("--xla_cpu_max_isa=AVX")
+        if "xla_backend_extra_options" not in flags:
+            added.append(f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}")
         if "xla_force_host_platform_device_count" not in flags:
             added.append(f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
         os.environ["XLA_FLAGS"] = " ".join([flags.strip()] + added).strip()

@@ -15,7 +15,7 @@ of one), in any batch (:func:`rollout_batch`) and under ``jax.vmap`` of :func:`r
 
 from __future__ import annotations
 
-from functools import partial
+from functools import partial, reduce
 from typing import NamedTuple
 
 import jax
@@ -150,13 +150,13 @@ def controller_arm(scn: Scenario) -> Arm:
 
 def _is_bad(c: "Carry"):
     """Diverged: flagged before, or a non-finite state, or ``|qd| >= QD_DIVERGED``."""
-    return c.diverged | ~(jnp.all(jnp.isfinite(c.q)) & jnp.all(jnp.abs(c.qd) < QD_DIVERGED))
+    return c.diverged | ~(C.every(jnp.isfinite(c.q)) & C.every(jnp.abs(c.qd) < QD_DIVERGED))
 
 
 def _at_target(scn: Scenario, q, qd):
     """Every joint within ``tol_q`` of its target (angles wrapped) and slower than ``tol_v``."""
     cp = scn.ctrl
-    return jnp.all(jnp.abs(C.wrap(q - scn.q_d)) <= cp.tol_q) & jnp.all(jnp.abs(qd) <= cp.tol_v)
+    return C.every(jnp.abs(C.wrap(q - scn.q_d)) <= cp.tol_q) & C.every(jnp.abs(qd) <= cp.tol_v)
 
 
 def _first(t_old, cond, t):
@@ -227,9 +227,10 @@ def _on_event_lanes(f, mask, keep, *args):
     """``vmap(f)(*args)`` for a function that gives ``keep`` wherever ``mask`` is False,
     computed on the ``mask`` lanes only.
 
-    At most :data:`EVENT_LANES` of them are gathered, updated and scattered back; with none
+    At most :data:`EVENT_LANES` of them are gathered, updated and put back; with none
     nothing is computed, with more every lane is (a ``lax.switch``). A row's bits are the
-    same either way: the same arithmetic runs on it.
+    same either way: the same arithmetic runs on it. Gathers only, no scatter or sort: XLA
+    on CPU then compiles a whole rollout loop as one function (:mod:`pmlum_jax.host`).
     """
     B = mask.shape[0]
     K = min(EVENT_LANES, B)
@@ -237,9 +238,13 @@ def _on_event_lanes(f, mask, keep, *args):
         return jax.vmap(f)(*args)
 
     def few():
-        idx = jnp.nonzero(mask, size=K, fill_value=B)[0]  # B: a padding slot, dropped on the way back
+        rank = jnp.cumsum(mask, dtype=jnp.int32)  # event lane b is the rank[b]-th one
+        idx = jnp.searchsorted(rank, jnp.arange(1, K + 1, dtype=jnp.int32), method="scan_unrolled")  # B: none
         out = jax.vmap(f)(*jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), args))
-        return jax.tree.map(lambda k, o: k.at[idx].set(o, mode="drop"), keep, out)
+        back = lambda k, o: jnp.where(  # noqa: E731
+            mask.reshape((B,) + (1,) * (k.ndim - 1)), jnp.take(o, rank - 1, axis=0, mode="clip"), k
+        )
+        return jax.tree.map(back, keep, out)
 
     count = jnp.sum(mask)
     return jax.lax.switch((count > 0).astype(jnp.int32) + (count > K), [lambda: keep, few, lambda: jax.vmap(f)(*args)])
@@ -317,7 +322,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, fla
         qd=jnp.where(bad, c.qd, qd),
         steer=st,  # a diverged row is frozen
         t_switch=_first(c.t_switch, switched, t),
-        max_abs_tau=jnp.maximum(c.max_abs_tau, jnp.where(bad, 0.0, jnp.max(jnp.abs(tau)))),
+        max_abs_tau=jnp.maximum(c.max_abs_tau, jnp.where(bad, 0.0, reduce(jnp.maximum, [jnp.abs(a) for a in tau_a]))),
         A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
         T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),

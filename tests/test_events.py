@@ -93,3 +93,18 @@ def test_metrics_bits_do_not_depend_on_the_batch():
         single = S.rollout(jax.tree.map(lambda x, i=i: x[i], scn), 20)[0]
         for k, v in single.items():
             np.testing.assert_array_equal(batch[k][i], np.asarray(v), err_msg=f"row {i} {k}")
+
+
+def test_rollout_loops_are_compiled_whole():
+    """XLA compiles a rollout's loop as one function (``pmlum_jax.host``) only while its body
+    holds no scatter, sort or custom call; a change that adds one makes every kernel of the
+    step a separate dispatch again (a single run about 15 times slower)."""
+    assert "xla_cpu_small_while_loop_byte_threshold" in __import__("os").environ.get("XLA_FLAGS", "")
+    exact, modelled = _mixed_rows()
+    one = S.rollout.lower(exact[0], 4).compile().as_text()
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
+    for scns in (exact, modelled):
+        batch = S.stack(scns * len(jax.devices()))
+        text = S._rollout_batch.lower(batch, 4, False, jnp.ones((), jnp.int32), mesh).compile().as_text()
+        assert 'xla_cpu_small_call="true"' in text and " while(" not in text.split("ENTRY")[1]
+    assert 'xla_cpu_small_call="true"' in one
