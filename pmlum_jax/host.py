@@ -13,10 +13,14 @@
   25 % faster, with the same bits. Loops holding a scatter, sort or custom call are not
   eligible, so the engine uses none (docs/performance.md).
 - ``jax_enable_x64 = True``: float64 by default, for the physics.
+- ``jax_compilation_cache_dir = ~/.cache/pmlum_jax/xla`` (``$XDG_CACHE_HOME`` if set), unless
+  a cache is configured already: XLA's compiled rollouts are kept on disk, so the next process
+  that runs the same shapes loads one (about 0.3 s) instead of compiling it (about 4 s).
 
 The flags take effect only if JAX's CPU backend is not yet initialised when pmlum_jax is
 imported, and never override a flag already in ``XLA_FLAGS``. Opt out before the import with
-``PMLUM_JAX_XLA_FLAGS=0`` (leave XLA_FLAGS alone) and ``PMLUM_JAX_X64=0`` (leave x64 alone).
+``PMLUM_JAX_XLA_FLAGS=0`` (leave XLA_FLAGS alone), ``PMLUM_JAX_X64=0`` (leave x64 alone) and
+``PMLUM_JAX_CACHE=0`` (no compilation cache; any other value: the cache folder).
 :func:`host_settings` says what was applied.
 """
 
@@ -46,16 +50,29 @@ def apply_on_import() -> None:
     x64 = os.environ.get("PMLUM_JAX_X64", "1") != "0"
     if x64:
         jax.config.update("jax_enable_x64", True)
-    _APPLIED.update(xla_flags_added=added, x64_enabled_by_pmlum_jax=x64)
+    cache = os.environ.get("PMLUM_JAX_CACHE", "1")
+    if cache != "0" and not jax.config.jax_compilation_cache_dir:
+        home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        folder = os.path.join(home, "pmlum_jax", "xla") if cache == "1" else cache
+        jax.config.update("jax_compilation_cache_dir", folder)
+    else:
+        cache = "0"
+    _APPLIED.update(xla_flags_added=added, x64_enabled_by_pmlum_jax=x64, cache_set_by_pmlum_jax=cache != "0")
 
 
 def host_settings() -> dict:
     """What ``import pmlum_jax`` changed, and what is in effect now.
 
     ``xla_flags_added``: the flags it appended to ``XLA_FLAGS`` (in effect only if JAX was not
-    initialised before); ``x64_enabled_by_pmlum_jax``; ``jax_enable_x64`` and ``devices``: the
-    state now (reading ``devices`` initialises JAX's backend).
+    initialised before); ``x64_enabled_by_pmlum_jax``; ``cache_set_by_pmlum_jax``;
+    ``jax_enable_x64``, ``compilation_cache_dir`` and ``devices``: the state now (reading
+    ``devices`` initialises JAX's backend).
     """
     import jax
 
-    return dict(_APPLIED, jax_enable_x64=bool(jax.config.jax_enable_x64), devices=len(jax.devices()))
+    return dict(
+        _APPLIED,
+        jax_enable_x64=bool(jax.config.jax_enable_x64),
+        compilation_cache_dir=jax.config.jax_compilation_cache_dir,
+        devices=len(jax.devices()),
+    )

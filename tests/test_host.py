@@ -29,8 +29,9 @@ def test_import_applies_and_reports_the_settings():
 
 def test_opt_outs_leave_the_process_alone():
     env = {k: v for k, v in __import__("os").environ.items() if k != "XLA_FLAGS"}
-    s = _settings(dict(env, PMLUM_JAX_XLA_FLAGS="0", PMLUM_JAX_X64="0"))
+    s = _settings(dict(env, PMLUM_JAX_XLA_FLAGS="0", PMLUM_JAX_X64="0", PMLUM_JAX_CACHE="0"))
     assert s["xla_flags_added"] == [] and s["XLA_FLAGS"] == "" and not s["jax_enable_x64"]
+    assert s["compilation_cache_dir"] is None and not s["cache_set_by_pmlum_jax"]
     assert s["devices"] == 1
 
 
@@ -39,3 +40,23 @@ def test_a_users_own_flag_is_kept():
     s = _settings(dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=3"))
     assert s["devices"] == 3 and "--xla_force_host_platform_device_count=3" in s["XLA_FLAGS"]
     assert not any("device_count" in f for f in s["xla_flags_added"])
+
+
+ROLLOUT = (
+    "import json, jax, pmlum_jax as pj; hits = []; "
+    "jax.monitoring.register_event_listener(lambda e, **k: hits.append(e) if e.endswith('cache_hits') else None); "
+    "c = pj.paper_case('AAP1', 'A'); c.pop('meta'); "
+    "scn = pj.make_scenario(c.pop('arm'), c.pop('q0'), c.pop('q_d'), **c); "
+    "m = pj.rollout(scn, 20)[0]; print(json.dumps([len(hits), float(m['max_abs_tau'])]))"
+)
+
+
+def test_a_second_process_loads_the_compiled_rollout_from_the_cache(tmp_path):
+    env = dict(__import__("os").environ, PMLUM_JAX_CACHE=str(tmp_path / "xla"))
+    runs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", ROLLOUT], env=env, capture_output=True, text=True, check=True)
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    assert any((tmp_path / "xla").iterdir())
+    assert runs[0][0] == 0 and runs[1][0] >= 1  # compiled, then loaded
+    assert runs[0][1] == runs[1][1]  # the same executable: the same bits
