@@ -28,6 +28,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import jax
@@ -37,6 +38,7 @@ import pandas as pd
 
 from pmlum_jax import simulation
 from pmlum_jax.cases import PAPER, paper_case
+from pmlum_jax.host import SMALL_LOOP_BYTES
 from pmlum_jax.model import mass_and_bias, preset
 from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_batch
 from pmlum_jax.sweep import run_sweep
@@ -299,13 +301,22 @@ def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
     return pd.DataFrame(rows), ghz
 
 
-ISAS = ("AVX", "AVX2", "AVX512", None)  # --xla_cpu_max_isa values; None: what the CPU offers
+_LOOP = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+SETTINGS = {  # process-wide XLA settings, each run in a fresh process; the first is what pmlum_jax sets
+    "AVX, whole-loop compilation (shipped)": f"--xla_cpu_max_isa=AVX {_LOOP}",
+    "AVX, kernel by kernel (XLA's default loops)": "--xla_cpu_max_isa=AVX",
+    "AVX2 (with FMA), whole-loop": f"--xla_cpu_max_isa=AVX2 {_LOOP}",
+    "AVX512, whole-loop": f"--xla_cpu_max_isa=AVX512 {_LOOP}",
+    "no ISA cap (the CPU's), whole-loop": _LOOP,
+}
 
 
-def _isa_probe(batch: int, n_steps: int, repeats: int) -> dict:
-    """In this process (its XLA flags): the float64 rate at ``batch``, and whether three rows give
-    the same bits at batch ``batch``, in a batch of 5 and alone (150 s of the bench's scenario)."""
+def _settings_probe(batch: int, n_steps: int, repeats: int) -> dict:
+    """In this process (its XLA flags): the float64 rate at ``batch``, the single 150 s run at
+    dt 1 ms, and whether three rows give the same bits at batch ``batch``, in a batch of 5 and
+    alone (150 s of the bench's scenario)."""
     r = bench_jax(batch, jnp.float64, n_steps, repeats)
+    single = bench_single(150.0, repeats=repeats)
     scn = _scenarios(batch, jnp.float64)
     big = rollout_batch(scn, 15000)
     small = rollout_batch(jax.tree.map(lambda x: x[:5], scn), 15000)
@@ -316,33 +327,78 @@ def _isa_probe(batch: int, n_steps: int, repeats: int) -> dict:
         for i in range(3)
         for k, v in alone[i].items()
     )
-    return dict(rate=r["rate"], compile_s=r["compile_s"], rows_reproducible=same)
+    return dict(rate=r["rate"], compile_s=r["compile_s"], single_run_s=single["run_s"], rows_reproducible=same)
 
 
-def bench_isa(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
-    """The price of the ISA cap: :func:`_isa_probe` in a fresh process per ``--xla_cpu_max_isa``."""
-    rows = []
-    for isa in ISAS:
-        flags = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        flags += f" --xla_cpu_max_isa={isa}" if isa else ""
-        env = dict(os.environ, PMLUM_JAX_XLA_FLAGS="0", XLA_FLAGS=flags)
-        code = f"import json, analysis.bench as b; print(json.dumps(b._isa_probe({batch}, {n_steps}, {repeats})))"
-        run = dict(capture_output=True, text=True, check=True, cwd=ROOT, env=env)
-        out = subprocess.run([sys.executable, "-c", code], **run)
-        rows.append(dict(max_isa=isa or "(none: the CPU's)", **json.loads(out.stdout.strip().splitlines()[-1])))
-    df = pd.DataFrame(rows)
-    df["x AVX"] = df["rate"] / df["rate"].iloc[0]
+_PRINT = "import json, analysis.bench as b; print(json.dumps"
+
+
+def _fresh(code: str, flags: str | None = None, cache: str = "0") -> dict:
+    """The JSON last printed by ``code`` run in a fresh Python process (``flags``: its whole
+    ``XLA_FLAGS``, with pmlum_jax's own left out; ``cache``: its ``PMLUM_JAX_CACHE``)."""
+    env = dict(os.environ, PMLUM_JAX_CACHE=cache)
+    if flags is not None:
+        devices = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        env.update(PMLUM_JAX_XLA_FLAGS="0", XLA_FLAGS=f"{devices} {flags}")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT, env=env)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_settings(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
+    """What the process-wide settings of ``pmlum_jax/host.py`` cost or buy: :func:`_settings_probe`
+    in a fresh process per entry of :data:`SETTINGS`."""
+    code = f"{_PRINT}(b._settings_probe({batch}, {n_steps}, {repeats})))"
+    df = pd.DataFrame([dict(setting=name, **_fresh(code, flags)) for name, flags in SETTINGS.items()])
+    df["x shipped"] = df["rate"] / df["rate"].iloc[0]
     return df
 
 
-def sweep_definition(rows: int, t_final: float, chunk_size: int = 2048) -> dict:
+def _first_call(batch: int, n_steps: int) -> dict:
+    """In this process: the first call of ``rollout_batch`` at ``batch`` less a second one
+    (trace, compile or cache load), and the second call."""
+    scn = _scenarios(batch, jnp.float64)
+    first, runs = _timed(lambda: jax.block_until_ready(rollout_batch(scn, n_steps)), 1)
+    return dict(compile_s=max(first - runs[0], 0.0), run_s=runs[0])
+
+
+def _sweep_wall(rows: int, t_final: float) -> dict:
+    """In this process: the wall time of a ``rows``-row sweep (chunk size the default), compile included."""
+    t = time.perf_counter()
+    out = run_sweep(sweep_definition(rows, t_final), progress=False)
+    return dict(wall_s=time.perf_counter() - t, statuses=out["status"].value_counts().to_dict())
+
+
+def bench_cache(batch: int, n_steps: int, rows: int, t_final: float) -> pd.DataFrame:
+    """The first call at ``batch`` and a ``rows``-row sweep, each in two fresh processes that
+    share a new compilation cache: the first compiles, the next loads (what a user's second
+    run of the same shapes gets)."""
+    rows_out = []
+    with tempfile.TemporaryDirectory() as cache:
+        for label in ("first process (compiles)", "next process (loads from the cache)"):
+            call = _fresh(f"{_PRINT}(b._first_call({batch}, {n_steps})))", cache=cache)
+            sweep = _fresh(f"{_PRINT}(b._sweep_wall({rows}, {t_final})))", cache=cache)
+            rows_out.append(
+                {
+                    "process": label,
+                    f"compile s, batch {batch}": call["compile_s"],
+                    f"sweep {rows} rows, wall s": sweep["wall_s"],
+                    "statuses": sweep["statuses"],
+                }
+            )
+    return pd.DataFrame(rows_out)
+
+
+def sweep_definition(rows: int, t_final: float, chunk_size: int | None = None) -> dict:
+    """The bench's sweep: the bench scenario's initial PL angles and velocities at random;
+    ``chunk_size`` None: the default of sweep definitions."""
+    run = {"dt": DT, "t_final": t_final, "samples": rows} | ({"chunk_size": chunk_size} if chunk_size else {})
     return {
         "name": "bench",
         "seed": 0,
         "preset": "AAP1",
         "case": "A",
         "base": {"sb_margin": 0.3, "link_m_feedback": True},
-        "run": {"dt": DT, "t_final": t_final, "chunk_size": chunk_size, "samples": rows},
+        "run": run,
         "axes": {"q0_3": {"uniform": [0.5, 1.1]}, "qd0_3": {"uniform": [-0.05, 0.05]}},
     }
 
@@ -367,7 +423,18 @@ def peak_memory_mb(rows: int) -> float:
 
 def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
     """All measurements; ``quick`` shrinks every size for a smoke test (one JAX batch, no
-    single-run and memory measurements: each compilation costs seconds)."""
+    single-run and memory measurements: each compilation costs seconds). In this process the
+    compilation cache is off, so every compile time is a compilation; :func:`bench_cache`
+    measures what the cache gives a user's next process."""
+    cached = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        return _run(quick, repeats)
+    finally:
+        jax.config.update("jax_enable_compilation_cache", cached)
+
+
+def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
     steps = 200 if quick else 1500
     rows = []
     sizes = (
@@ -394,15 +461,12 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
         extra["levers"] = bench_levers(4096, steps, 2 * repeats + 1)
-        extra["isa"] = bench_isa(4096, steps, repeats)
-    extra["step cost"], extra["clock GHz"] = bench_step_cost(rates, os.cpu_count() or 1)
-    n_rows, horizon, chunk = (16, 2.0, 8) if quick else (10_000, 150.0, 2048)
-    t = time.perf_counter()
-    out = run_sweep(sweep_definition(n_rows, horizon, chunk), progress=False)
-    extra[f"sweep {n_rows} rows x {horizon:g} s at dt {DT} s: wall s (compile included)"] = time.perf_counter() - t
-    extra["sweep statuses"] = out["status"].value_counts().to_dict()
-    if not quick:
+        extra["settings"] = bench_settings(4096, steps, repeats)
+        extra["cache"] = bench_cache(4096, steps, 10_000, 150.0)
         extra["peak RSS of a 100000-row sweep: MB"] = peak_memory_mb(100_000)
+    else:
+        extra["sweep 16 rows x 2 s, in this process: wall s"] = _sweep_wall(16, 2.0)["wall_s"]
+    extra["step cost"], extra["clock GHz"] = bench_step_cost(rates, os.cpu_count() or 1)
     extra["devices"] = [str(d) for d in jax.devices()]
     return df, extra
 
@@ -412,7 +476,9 @@ def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
     r = df.set_index(["impl", "batch"])["rate"]
     jax64 = r[("jax float64", 4096)]
     comp = df[(df["impl"] == "jax float64") & (df["batch"] == 4096)]["compile_s"].iloc[0]
-    sweep = next(v for k, v in extra.items() if k.startswith("sweep 10000"))
+    cache = extra["cache"].set_index("process")
+    first, nxt = cache.index
+    sweep = "sweep 10000 rows, wall s"
     single = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"]
     rows = [
         ("x numba prange full hybrid", jax64 / r[("numba prange full hybrid", 4096)], ">= 1.5"),
@@ -420,8 +486,10 @@ def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
         ("x numpy unrolled full hybrid", jax64 / r[("numpy unrolled full hybrid", 4096)], ">= 10"),
         ("float32 / float64", r[("jax float32", 4096)] / jax64, ">= 1.8"),
         ("compile s, batch 4096", comp, "<= 3"),
+        ("  the same, a user's next process (compilation cache)", cache.loc[nxt, "compile s, batch 4096"], "<= 3"),
         ("one 150 s run at dt 1 ms, s after compile", single, "<= 0.3"),
-        ("10 000-row 150 s sweep, s wall with compile", sweep, "<= 15"),
+        ("10 000-row 150 s sweep, s wall with compile (fresh process)", cache.loc[first, sweep], "<= 15"),
+        ("  the same, a user's next process (compilation cache)", cache.loc[nxt, sweep], "<= 15"),
     ]
     return pd.DataFrame(rows, columns=["figure", "measured", "target"])
 
@@ -485,7 +553,7 @@ def main(argv=None) -> dict:
         )
         + " (the Numba loops need the `bench` extra).",
     ]
-    tables = {k: extra.pop(k) for k in ("levers", "isa", "step cost") if k in extra}
+    tables = {k: extra.pop(k) for k in ("levers", "settings", "cache", "step cost") if k in extra}
     if not a.quick:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
@@ -500,16 +568,29 @@ def main(argv=None) -> dict:
             "",
             md(tables["levers"].rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)"})),
         ]
-    if "isa" in tables:
+    if "settings" in tables:
         lines += [
             "",
-            "## The price of bitwise-reproducible rows",
+            "## What the process-wide settings cost and buy",
             "",
-            "`import pmlum_jax` caps XLA at AVX without FMA (`pmlum_jax/host.py`). Each row below is a fresh "
-            "process with another cap: the float64 rate at batch 4096, and whether three rows of the bench give "
-            "the same bits in that batch, in a batch of 5 and alone (150 s each).",
+            "`import pmlum_jax` caps XLA at AVX without FMA, for bitwise-reproducible rows, and has XLA compile a "
+            "whole rollout loop as one function instead of dispatching each kernel of the step on its own "
+            "(`pmlum_jax/host.py`). Each row below is a fresh process with other settings: the float64 rate at "
+            "batch 4096, the single 150 s run at dt 1 ms, and whether three rows of the bench give the same bits "
+            "in that batch, in a batch of 5 and alone (150 s each).",
             "",
-            md(tables["isa"]),
+            md(tables["settings"].rename(columns={"rate": "traj-steps/s", "single_run_s": "single run s"})),
+        ]
+    if "cache" in tables:
+        lines += [
+            "",
+            "## The compilation cache",
+            "",
+            "`import pmlum_jax` keeps XLA's compiled executables on disk (`pmlum_jax/host.py`). Two fresh processes "
+            "share a new, empty cache: the first call at batch 4096 (trace and compile, or load) and the 10 000-row, "
+            "150 s sweep of the targets (chunk size the default, compile included):",
+            "",
+            md(tables["cache"]),
         ]
     lines += [
         "",
@@ -528,8 +609,7 @@ def main(argv=None) -> dict:
     if ("jax float64", 1) in r.index:
         notes.append(
             f"At batch 1 the JAX loop runs {r[('jax float64', 1)]:.3g} trajectory-steps/s, "
-            f"{r[('jax float64', 1)] / ref['numpy vectorised RK4']:.2g} x the vectorised NumPy baseline: "
-            "a single trajectory pays XLA's per-kernel overhead each step; the batch amortises it."
+            f"{r[('jax float64', 1)] / ref['numpy vectorised RK4']:.2g} x the vectorised NumPy baseline."
         )
     lines += [""] + notes + ["", f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv)."]
     lines += footer("bench", a.quick, clock())
