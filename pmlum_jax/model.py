@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .trig import sincos
+from .trig import from_parts, sincos, sincos_parts
 
 
 class _ArmFields(NamedTuple):
@@ -130,14 +130,16 @@ def coefficient_terms(arm: Arm):
     ]
 
 
-def relative_trig(q):
+def relative_trig(q, parts=None):
     """``(sin phi_j, cos phi_j)`` lists of the orientations ``phi_j = theta_j - theta_0``.
 
     Only these enter the dynamics (it is invariant to a rotation of the whole arm), so
     ``2 (n - 1)`` trigonometric calls suffice; shared by every model evaluated at ``q``.
+    ``parts``: :func:`~pmlum_jax.trig.sincos_parts` of ``q[1:]`` when already computed.
     """
     n = q.shape[0]
-    sq, cq = zip(*(sincos(q[j]) for j in range(1, n)))
+    parts = [sincos_parts(q[j]) for j in range(1, n)] if parts is None else parts
+    sq, cq = zip(*(from_parts(*p) for p in parts))
     sp, cp = [jnp.zeros_like(q[0]), sq[0]], [jnp.ones_like(q[0]), cq[0]]
     for j in range(2, n):  # angle addition: phi_j = phi_{j-1} + q_j
         sp, cp = (sp + [sp[-1] * cq[j - 1] + cp[-1] * sq[j - 1]], cp + [cp[-1] * cq[j - 1] - sp[-1] * sq[j - 1]])

@@ -27,6 +27,7 @@ from .errors import UserError
 from .integrator import rk4_step
 from .model import Arm, endpoint, mass_and_bias, mass_bias_terms, relative_trig, solve_terms
 from .params import resolve
+from .trig import sincos_parts
 
 STATUSES = ("converged", "not_switched", "steering_failed", "timeout", "diverged")
 QD_DIVERGED = 1e3  # |qd| [rad/s] beyond which a trajectory is declared diverged
@@ -112,7 +113,10 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
     v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid, flags.steering)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     n = q.shape[0]
-    v, trig = materialize((v, relative_trig(q)), token)
+    # the kernel polynomials once, then the orientations once: XLA would repeat both in the
+    # fusion of every output that needs them (a sine and a cosine each, every M and H entry)
+    v, parts = materialize((v, [sincos_parts(q[j]) for j in range(1, n)]), token)
+    trig = materialize(relative_trig(q, parts), token)
     M, H = mass_bias_terms(scn.arm, q, qd, trig)
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque

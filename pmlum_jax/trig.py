@@ -39,15 +39,27 @@ def _poly(z, coeffs):
     return acc
 
 
-def sincos(x):
-    """``(sin x, cos x)`` elementwise; same dtype as ``x``."""
+def sincos_parts(x):
+    """The work of :func:`sincos` before its quadrant selection: the kernel polynomials ``s``
+    and ``c`` on the reduced angle, and the quadrant ``k mod 4``. A caller that computes these
+    once (into buffers) keeps XLA from repeating them in the fusion of each output."""
     k = jnp.round(x * _TWO_OVER_PI)
     r = ((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]
     z = r * r
     s = r + r * z * _poly(z, _S)
     c = 1.0 - 0.5 * z + z * z * _poly(z, _C)
     quadrant = k - 4.0 * jnp.floor(k * 0.25)  # k mod 4, exact for integer-valued k
+    return s, c, quadrant
+
+
+def from_parts(s, c, quadrant):
+    """``(sin x, cos x)`` from :func:`sincos_parts` of ``x``."""
     swap = (quadrant == 1) | (quadrant == 3)
     sin = jnp.where(swap, c, s) * jnp.where(quadrant >= 2, -1.0, 1.0)
     cos = jnp.where(swap, s, c) * jnp.where((quadrant == 1) | (quadrant == 2), -1.0, 1.0)
     return sin, cos
+
+
+def sincos(x):
+    """``(sin x, cos x)`` elementwise; same dtype as ``x``."""
+    return from_parts(*sincos_parts(x))
