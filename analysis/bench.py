@@ -553,9 +553,9 @@ def main(argv=None) -> dict:
         )
         + " (the Numba loops need the `bench` extra).",
     ]
-    tables = {k: extra.pop(k) for k in ("levers", "settings", "cache", "step cost") if k in extra}
     if not a.quick:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
+    tables = {k: extra.pop(k) for k in ("levers", "settings", "cache", "step cost") if k in extra}
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
     if "levers" in tables:
         lines += [
