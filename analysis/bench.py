@@ -557,41 +557,35 @@ def main(argv=None) -> dict:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
     tables = {k: extra.pop(k) for k in ("levers", "settings", "cache", "step cost") if k in extra}
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
-    if "levers" in tables:
-        lines += [
-            "",
-            "## What each lever of the step buys",
-            "",
+    sections = (
+        (
+            "levers",
+            "What each lever of the step buys",
             "The full hybrid at batch 4096, float64, with the batch-level step's levers switched off one at a time "
             "(trace-time settings of `pmlum_jax/simulation.py`; every setting gives the same bits, "
             "`tests/test_events.py`):",
-            "",
-            md(tables["levers"].rename(columns={"rate": "traj-steps/s", "run_s": "run s (median)"})),
-        ]
-    if "settings" in tables:
-        lines += [
-            "",
-            "## What the process-wide settings cost and buy",
-            "",
+        ),
+        (
+            "settings",
+            "What the process-wide settings cost and buy",
             "`import pmlum_jax` caps XLA at AVX without FMA, for bitwise-reproducible rows, and has XLA compile a "
             "whole rollout loop as one function instead of dispatching each kernel of the step on its own "
             "(`pmlum_jax/host.py`). Each row below is a fresh process with other settings: the float64 rate at "
             "batch 4096, the single 150 s run at dt 1 ms, and whether three rows of the bench give the same bits "
             "in that batch, in a batch of 5 and alone (150 s each).",
-            "",
-            md(tables["settings"].rename(columns={"rate": "traj-steps/s", "single_run_s": "single run s"})),
-        ]
-    if "cache" in tables:
-        lines += [
-            "",
-            "## The compilation cache",
-            "",
+        ),
+        (
+            "cache",
+            "The compilation cache",
             "`import pmlum_jax` keeps XLA's compiled executables on disk (`pmlum_jax/host.py`). Two fresh processes "
             "share a new, empty cache: the first call at batch 4096 (trace and compile, or load) and the 10 000-row, "
             "150 s sweep of the targets (chunk size the default, compile included):",
-            "",
-            md(tables["cache"]),
-        ]
+        ),
+    )
+    names = {"rate": "traj-steps/s", "run_s": "run s (median)", "single_run_s": "single run s"}
+    for key, title, text in sections:
+        if key in tables:
+            lines += ["", f"## {title}", "", text, "", md(tables[key].rename(columns=names))]
     lines += [
         "",
         "## Where the time goes",
