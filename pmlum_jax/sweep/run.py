@@ -50,9 +50,19 @@ def run_chunk(d: SweepDefinition, rows: pd.DataFrame) -> pd.DataFrame:
     The batch is padded to ``run.chunk_size`` (repeating its last row) so every chunk has
     one shape; :func:`~pmlum_jax.simulation.rollout_batch` shards it across the devices.
     """
+    return _collect(*_launch(d, rows))
+
+
+def _launch(d: SweepDefinition, rows: pd.DataFrame):
+    """Start a chunk: JAX dispatches asynchronously, so this returns while it runs."""
     batch, B = rows_scenario(d, rows)
     pad = np.concatenate([np.arange(B), np.full(max(d.run.chunk_size, 2) - B, B - 1)])
-    met = jax.tree.map(lambda x: np.asarray(x)[:B], rollout_batch(jax.tree.map(lambda x: x[pad], batch), d.run.n_steps))
+    return rows, B, rollout_batch(jax.tree.map(lambda x: x[pad], batch), d.run.n_steps)
+
+
+def _collect(rows: pd.DataFrame, B: int, met) -> pd.DataFrame:
+    """The table of a chunk started by :func:`_launch` (waits for it)."""
+    met = jax.tree.map(lambda x: np.asarray(x)[:B], met)
     out = rows.reset_index(drop=True).copy()
     for k in METRICS:
         out[k] = met[k]
@@ -60,6 +70,19 @@ def run_chunk(d: SweepDefinition, rows: pd.DataFrame) -> pd.DataFrame:
         out[f"final_q_error_{i + 1}"] = met["final_q_error"][:, i]
     out["status"] = np.asarray(STATUSES)[met["status"]]
     return out
+
+
+def _run_local(d, rows, chunks, pending, finish):
+    """The chunks one after another, each started before the previous one's table is built
+    and written, so the host's work overlaps the next chunk's computation."""
+    running = None
+    for i in pending:
+        started = (i, _launch(d, rows.loc[chunks[i]]))
+        if running is not None:
+            finish(running[0], _collect(*running[1]))
+        running = started
+    if running is not None:
+        finish(running[0], _collect(*running[1]))
 
 
 def _write_atomic(df: pd.DataFrame, path: Path):
@@ -153,11 +176,10 @@ def run_sweep(
 
     try:
         if executor == "local":
-            for i in pending:
-                finish(i, run_chunk(d, rows.loc[chunks[i]]))
+            _run_local(d, rows, chunks, pending, finish)
         else:
             _run_dask(d, rows, chunks, pending, scheduler, finish)
-    except KeyboardInterrupt:  # finished chunks are on disk; the one in flight is dropped
+    except KeyboardInterrupt:  # finished chunks are on disk; the ones in flight are dropped
         bar.close()
         if out is not None:
             for tmp in (out / "chunks").glob(f".chunk_*.{os.getpid()}.tmp"):
