@@ -275,6 +275,50 @@ def bench_levers(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
     return df
 
 
+TURNS = {  # the baselines of the targets: bench name -> function of analysis.baselines
+    "numba prange full hybrid": "numba_hybrid",
+    "numba prange stage 1": "numba_stage1",
+    "numpy unrolled full hybrid": "numpy_hybrid",
+}
+
+
+def bench_turns(batch: int, rounds: int) -> pd.DataFrame:
+    """JAX (float64 and float32) and the strongest baselines timed in turns: each of ``rounds`` rounds runs
+    every implementation once (at its steps of :data:`BASELINES`), so that a change of the
+    machine's load hits all of them alike. Per implementation: the median rate, and the
+    median over rounds of JAX's rate divided by its rate in the same round."""
+    from analysis import baselines
+
+    q0, qd0 = baselines.start_states(batch)
+    runs = {}
+    for name, dtype in (("jax float64", jnp.float64), ("jax float32", jnp.float32)):
+        scn = _scenarios(batch, dtype)
+        jax.block_until_ready(rollout_batch(scn, 1500))  # compile
+        runs[name] = (1500, lambda scn=scn: jax.block_until_ready(rollout_batch(scn, 1500)))
+    for name, function in TURNS.items():
+        if name in BASELINES:
+            fn, steps = getattr(baselines, function), BASELINES[name][2]
+            fn(q0[:2], qd0[:2], n_steps=2)  # compile (Numba) or warm up
+            runs[name] = (steps, lambda fn=fn, steps=steps: fn(q0, qd0, n_steps=steps))
+    rates = {name: [] for name in runs}
+    for _ in range(rounds):
+        for name, (steps, fn) in runs.items():
+            t = time.perf_counter()
+            fn()
+            rates[name].append(batch * steps / (time.perf_counter() - t))
+    jax_rates = np.array(rates["jax float64"])
+    return pd.DataFrame(
+        [
+            {
+                "impl": name,
+                "traj-steps/s (median)": float(np.median(r)),
+                "JAX float64 is (median of rounds)": float(np.median(jax_rates / np.array(r))),
+            }
+            for name, r in rates.items()
+        ]
+    )
+
+
 def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
     """:func:`analysis.hlo.step_cost` of one device's shard of the batch-4096 bench (float64 and
     float32) and of the single run (batch 1, no fusion barriers), with the arithmetic rate and
@@ -460,6 +504,7 @@ def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"] = single["compile_s"]
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
+        extra["turns"] = bench_turns(4096, 2 * repeats + 1)
         extra["levers"] = bench_levers(4096, steps, 2 * repeats + 1)
         extra["settings"] = bench_settings(4096, steps, repeats)
         extra["cache"] = bench_cache(4096, steps, 10_000, 150.0)
@@ -473,18 +518,17 @@ def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
 
 def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
     """The measured figures next to the targets (float64, batch 4096, the same run)."""
-    r = df.set_index(["impl", "batch"])["rate"]
-    jax64 = r[("jax float64", 4096)]
     comp = df[(df["impl"] == "jax float64") & (df["batch"] == 4096)]["compile_s"].iloc[0]
     cache = extra["cache"].set_index("process")
     first, nxt = cache.index
     sweep = "sweep 10000 rows, wall s"
     single = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"]
+    turns = extra["turns"].set_index("impl")["JAX float64 is (median of rounds)"]
     rows = [
-        ("x numba prange full hybrid", jax64 / r[("numba prange full hybrid", 4096)], ">= 1.5"),
-        ("x numba prange stage 1", jax64 / r[("numba prange stage 1", 4096)], ">= 1.0"),
-        ("x numpy unrolled full hybrid", jax64 / r[("numpy unrolled full hybrid", 4096)], ">= 10"),
-        ("float32 / float64", r[("jax float32", 4096)] / jax64, ">= 1.8"),
+        ("x numba prange full hybrid (timed in turns)", turns["numba prange full hybrid"], ">= 1.5"),
+        ("x numba prange stage 1 (timed in turns)", turns["numba prange stage 1"], ">= 1.0"),
+        ("x numpy unrolled full hybrid (timed in turns)", turns["numpy unrolled full hybrid"], ">= 10"),
+        ("float32 / float64 (timed in turns)", 1 / turns["jax float32"], ">= 1.8"),
         ("compile s, batch 4096", comp, "<= 3"),
         ("  the same, a user's next process (compilation cache)", cache.loc[nxt, "compile s, batch 4096"], "<= 3"),
         ("one 150 s run at dt 1 ms, s after compile", single, "<= 0.3"),
@@ -555,9 +599,16 @@ def main(argv=None) -> dict:
     ]
     if not a.quick:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
-    tables = {k: extra.pop(k) for k in ("levers", "settings", "cache", "step cost") if k in extra}
+    tables = {k: extra.pop(k) for k in ("turns", "levers", "settings", "cache", "step cost") if k in extra}
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
     sections = (
+        (
+            "turns",
+            "Head to head, timed in turns",
+            "The table above times each implementation on its own, minutes apart, on a shared machine. Here JAX "
+            "(batch 4096) and the baselines of the targets run one after another in each round, so a change of "
+            "load hits all alike; the ratios of the targets are the medians over the rounds:",
+        ),
         (
             "levers",
             "What each lever of the step buys",
