@@ -45,7 +45,8 @@ def when(flag, compute, skipped):
 
 def every(x):
     """``jnp.all(x)`` over the (short, static) first axis, unrolled into ``&``: XLA on CPU
-    runs a small reduction as a scalar loop per row, about 10x the cost of the fused ``&``."""
+    runs a small reduction as a scalar loop per row (in a profile of the step, one such
+    reduction over 3 joints was its dearest kernel, 17 us for 2048 rows)."""
     out = x[0]
     for i in range(1, x.shape[0]):
         out = out & x[i]

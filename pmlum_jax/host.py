@@ -9,9 +9,10 @@
 - ``XLA_FLAGS += --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10^15``:
   XLA on CPU then compiles a whole ``while`` loop (a rollout's ``scan``) as one function
   instead of dispatching each kernel of its body on its own (about 60 ns each, a hundred or
-  more per step). One 150 s run at dt 1 ms took 0.1 s instead of 1.4 s, batch 4096 ran about
-  25 % faster, with the same bits. Loops holding a scatter, sort or custom call are not
-  eligible, so the engine uses none (docs/performance.md). Other backends ignore the option
+  more per step). One 150 s run at dt 1 ms took 0.06 s instead of 1.4 s, with the same bits;
+  at batch 4096 alternating runs gave +25 %, the full bench runs anywhere from -8 % to +25 %
+  (docs/performance.md). Loops holding a scatter, sort or custom call are not
+  eligible, so the engine uses none. Other backends ignore the option
   (XLA passes options named ``xla_*`` to no LLVM).
 - ``jax_enable_x64 = True``: float64 by default, for the physics.
 - ``jax_compilation_cache_dir = ~/.cache/pmlum_jax/xla`` (``$XDG_CACHE_HOME`` if set), unless

@@ -98,7 +98,7 @@ def test_metrics_bits_do_not_depend_on_the_batch():
 def test_rollout_loops_are_compiled_whole():
     """XLA compiles a rollout's loop as one function (``pmlum_jax.host``) only while its body
     holds no scatter, sort or custom call; a change that adds one makes every kernel of the
-    step a separate dispatch again (a single run about 15 times slower)."""
+    step a separate dispatch again (a single run about 20 times slower)."""
     assert "xla_cpu_small_while_loop_byte_threshold" in __import__("os").environ.get("XLA_FLAGS", "")
     exact, modelled = _mixed_rows()
     one = S.rollout.lower(exact[0], 4).compile().as_text()
