@@ -356,7 +356,7 @@ def numpy_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15
             t_conv = np.where(inside, np.where(np.isnan(t_conv), t, t_conv), np.nan)
             if k == n_steps:
                 break
-            # -- controllers.update_mode (paper profile)
+            # -- controllers.mode_events and apply_events (paper profile)
             e = _np_wrap(x2 - q2d)
             cycle_end = (mode == STEER) & (t - t_c >= T - end_tol)
             at_rest = (np.abs(e) <= p["stop_q"]) & (np.abs(w2) <= p["stop_v"])
@@ -689,7 +689,7 @@ def _build(trig: str):
                     t_conv = math.nan
                 if k == n_steps:  # simulation._final: the events of the final state only
                     break
-                # -- controllers.update_mode (paper profile: settled, approach, adapt off)
+                # -- controllers.mode_events and apply_events (paper profile: settled, approach, adapt off)
                 e = wrap(x2 - q2d)
                 cycle_end = mode == STEER and (t - t_c >= T - end_tol)
                 at_rest = abs(e) <= stop_q and abs(w2) <= stop_v
@@ -785,7 +785,7 @@ def numba_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15
     runs it, in Numba (``prange`` over trajectories, scalar code inside).
 
     Per step, on the state at ``t = k dt``: the events (divergence, t1, the tolerance box),
-    then the switching logic of :func:`pmlum_jax.controllers.update_mode` (S_a, S_b with
+    then the switching logic of :func:`pmlum_jax.controllers.mode_events` (S_a, S_b with
     margin, a cycle start with T of eq. 41 rounded to an even number of steps and A of eq. 43,
     DONE at a cycle end at rest, the next cycle while S_b holds, else STAGE1; DONE's re-steer
     when the PL drifts more than half the tolerance), then one RK4 step in the new mode with

@@ -397,14 +397,6 @@ def bench_settings(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
     return df
 
 
-def _first_call(batch: int, n_steps: int) -> dict:
-    """In this process: the first call of ``rollout_batch`` at ``batch`` less a second one
-    (trace, compile or cache load), and the second call."""
-    scn = _scenarios(batch, jnp.float64)
-    first, runs = _timed(lambda: jax.block_until_ready(rollout_batch(scn, n_steps)), 1)
-    return dict(compile_s=max(first - runs[0], 0.0), run_s=runs[0])
-
-
 def _sweep_wall(rows: int, t_final: float) -> dict:
     """In this process: the wall time of a ``rows``-row sweep (chunk size the default), compile included."""
     t = time.perf_counter()
@@ -419,7 +411,7 @@ def bench_cache(batch: int, n_steps: int, rows: int, t_final: float) -> pd.DataF
     rows_out = []
     with tempfile.TemporaryDirectory() as cache:
         for label in ("first process (compiles)", "next process (loads from the cache)"):
-            call = _fresh(f"{_PRINT}(b._first_call({batch}, {n_steps})))", cache=cache)
+            call = _fresh(f"{_PRINT}(b.bench_jax({batch}, b.jnp.float64, {n_steps}, 1)))", cache=cache)
             sweep = _fresh(f"{_PRINT}(b._sweep_wall({rows}, {t_final})))", cache=cache)
             rows_out.append(
                 {

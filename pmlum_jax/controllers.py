@@ -383,11 +383,6 @@ def apply_events(arm: Arm, cp: ControlParams, st: SteerState, t, q2d, dt, ev: Mo
     return new._replace(mode=jnp.where(ev.done, DONE, jnp.where(ev.to_stage1, STAGE1, new.mode)))
 
 
-def update_mode(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp):
-    """:func:`mode_events` then :func:`apply_events`: the new state of one trajectory."""
-    return apply_events(arm, cp, st, t, q_d[-1], dt, mode_events(arm, cp, st, t, q, qd, q_d, dt, Mp))
-
-
 def schur_active(M):
     """``S = M_aa - M_ap M_pa / M_pp`` (nested lists): the active inertia under PFL.
 
