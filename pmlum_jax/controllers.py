@@ -121,7 +121,7 @@ def s_b(q20, v0, q2d, margin=0.0):
     entry edge (+-pi/2, the side the PL comes from) to ``q2d``.
     """
     q20, q2d = wrap(q20), wrap(q2d)
-    half = jnp.pi / 2
+    half = jnp.asarray(jnp.pi / 2, jnp.result_type(q20, q2d))  # typed, as in steering_input
     upper = q2d >= 0  # Q1 or Q2: the entry edge is +pi/2, else -pi/2
     edge = jnp.where(upper, half, -half)
     same_quadrant = (jnp.sign(q20 - edge) == jnp.sign(q2d - edge)) & (jnp.sign(q20) == jnp.sign(q2d))
@@ -158,7 +158,8 @@ def steering_input(A, T, s, s_piece=None):
     """
     s_piece = s if s_piece is None else s_piece
     w = 4 * jnp.pi / T
-    sign = jnp.where(s_piece < T / 2, 1.0, -1.0) * ((s_piece >= 0) & (s_piece < T))
+    one = jnp.ones_like(A)  # typed: Python constants would make the select float64
+    sign = jnp.where(s_piece < T / 2, one, -one) * ((s_piece >= 0) & (s_piece < T))
     sin, cos = sincos(w * s)
     return sign * A * cos, sign * A / w * sin, sign * A / w**2 * (1 - cos)
 
@@ -267,11 +268,12 @@ def approach_push(cp: ControlParams, q2, v, q2d):
     (``|sin 2q| >= APPROACH_SIN_MIN``), where a cycle can do little. Returns ``(push, dv)``.
     """
     q2, q2d = wrap(q2), wrap(q2d)
-    E = jnp.where(q2d >= 0, jnp.pi / 2, -jnp.pi / 2)
-    d = jnp.where(q2d >= E, 1.0, -1.0)
+    half, one = jnp.asarray(jnp.pi / 2, q2.dtype), jnp.ones_like(q2)
+    E = jnp.where(q2d >= 0, half, -half)
+    d = jnp.where(q2d >= E, one, -one)
     vd, va = v * d, cp.approach_v
     s2 = sincos(2 * q2)[0]
-    feeder = jnp.where(s2 >= 0, 1.0, -1.0) == d
+    feeder = (s2 >= 0) == (d > 0)
     fast = vd > APPROACH_FAST * va
     coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
     coast_on = (vd >= va / 2) | (_to_quadrant_edge(q2, d) <= cp.approach_wait * vd)

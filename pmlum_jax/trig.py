@@ -55,9 +55,8 @@ def sincos_parts(x):
 def from_parts(s, c, quadrant):
     """``(sin x, cos x)`` from :func:`sincos_parts` of ``x``."""
     swap = (quadrant == 1) | (quadrant == 3)
-    sin = jnp.where(swap, c, s) * jnp.where(quadrant >= 2, -1.0, 1.0)
-    cos = jnp.where(swap, s, c) * jnp.where((quadrant == 1) | (quadrant == 2), -1.0, 1.0)
-    return sin, cos
+    sin, cos = jnp.where(swap, c, s), jnp.where(swap, s, c)
+    return jnp.where(quadrant >= 2, -sin, sin), jnp.where((quadrant == 1) | (quadrant == 2), -cos, cos)
 
 
 def sincos(x):

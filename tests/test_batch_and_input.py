@@ -1,5 +1,7 @@
 """Everything vmaps, and bad input fails early with a message naming the field."""
 
+import re
+
 import jax
 import numpy as np
 import pytest
@@ -50,6 +52,9 @@ def test_float32_option_runs_in_single_precision():
     assert q.dtype == jnp.float32
     ref, _ = rollout(pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], QD, dt=1e-2), 1500)
     assert np.isfinite(float(ref["t1"])) and abs(float(met["t1"]) - float(ref["t1"])) <= 0.05
+    # and nothing of it in float64: Python constants in a select would make it float64 work
+    hlo = rollout.lower(scn, 1500, True).compile().as_text()
+    assert not re.findall(r"= f64\[[^\]]*\]\S* ([\w-]+)\(", hlo)
 
 
 @pytest.mark.parametrize(
