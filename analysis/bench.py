@@ -221,27 +221,29 @@ def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> 
     return dict(compile_s=max(first - run_s, 0.0), run_s=run_s)
 
 
-LEVERS = {  # name: the trace-time settings of pmlum_jax.simulation it stands for
-    "batch-level step (as shipped)": dict(EVENT_LANES=simulation.EVENT_LANES, BATCH_FLAGS=True),
-    "mode update on every row (EVENT_LANES = 0)": dict(EVENT_LANES=0, BATCH_FLAGS=True),
-    "no batch-level skips (BATCH_FLAGS = False)": dict(EVENT_LANES=simulation.EVENT_LANES, BATCH_FLAGS=False),
+SHIPPED = "batch-level step (as shipped)"
+LEVERS = {  # name: the trace-time settings of pmlum_jax.simulation it changes from the shipped ones
+    SHIPPED: {},
+    "mode update on every row (EVENT_LANES = 0)": dict(EVENT_LANES=0),
+    "no batch-level skips (BATCH_FLAGS = False)": dict(BATCH_FLAGS=False),
     "neither: every row does all the work": dict(EVENT_LANES=0, BATCH_FLAGS=False),
+    "a device's whole share at once, no tiles (DEVICE_ROWS = 0)": dict(DEVICE_ROWS=0),
 }
 
 
-def bench_levers(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
-    """float64 throughput with each lever of the batch-level step switched off: one executable
-    per setting (a re-trace each), timed in turns so that a change of the machine's load hits
-    every setting alike; median of ``repeats`` turns."""
+def bench_levers(batch: int, n_steps: int, repeats: int, names=tuple(LEVERS)) -> pd.DataFrame:
+    """float64 throughput with each lever of :data:`LEVERS` in ``names`` switched off: one
+    executable per setting (a re-trace each), timed in turns so that a change of the machine's
+    load hits every setting alike; median of ``repeats`` turns."""
     scn = _scenarios(batch, jnp.float64)
     mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
     scn = jax.device_put(scn, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rows")))
     token = jnp.ones((), jnp.int32)
-    shipped = {k: getattr(simulation, k) for k in ("EVENT_LANES", "BATCH_FLAGS")}
+    shipped = {k: getattr(simulation, k) for k in ("EVENT_LANES", "BATCH_FLAGS", "DEVICE_ROWS")}
     compiled, compile_s = {}, {}
     try:
-        for name, settings in LEVERS.items():
-            for k, v in settings.items():
+        for name in names:
+            for k, v in (shipped | LEVERS[name]).items():
                 setattr(simulation, k, v)
             jax.clear_caches()
             t = time.perf_counter()
@@ -263,6 +265,7 @@ def bench_levers(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
         [
             dict(
                 setting=name,
+                batch=batch,
                 compile_s=compile_s[name],
                 run_s=float(np.median(r)),
                 rate=batch * n_steps / float(np.median(r)),
@@ -497,7 +500,10 @@ def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
         extra["turns"] = bench_turns(4096, 2 * repeats + 1)
-        extra["levers"] = bench_levers(4096, steps, 2 * repeats + 1)
+        tiles = bench_levers(
+            32768, steps // 5, 2 * repeats + 1, (SHIPPED, "a device's whole share at once, no tiles (DEVICE_ROWS = 0)")
+        )
+        extra["levers"] = pd.concat([bench_levers(4096, steps, 2 * repeats + 1), tiles], ignore_index=True)
         extra["settings"] = bench_settings(4096, steps, repeats)
         extra["cache"] = bench_cache(4096, steps, 10_000, 150.0)
         extra["peak RSS of a 100000-row sweep: MB"] = peak_memory_mb(100_000)
@@ -604,7 +610,8 @@ def main(argv=None) -> dict:
         (
             "levers",
             "What each lever of the step buys",
-            "The full hybrid at batch 4096, float64, with the batch-level step's levers switched off one at a time "
+            "The full hybrid, float64, at batch 4096 (and 32 768 for the tiles), with the batch-level step's "
+            "levers switched off one at a time "
             "(trace-time settings of `pmlum_jax/simulation.py`; every setting gives the same bits, "
             "`tests/test_events.py`):",
         ),

@@ -218,8 +218,12 @@ def _init(scn: Scenario) -> Carry:
 # mode update is computed apart (:func:`_on_event_lanes`; 0: every row, every step). BATCH_FLAGS
 # False: no work is skipped by the :class:`Flags` (every row does all of it, as alone in a batch
 # that needs everything).
+# DEVICE_ROWS: on CPU, the most rows a device advances at once; a larger share runs as equal
+# tiles one after the other (:func:`_run_tiles`), as XLA's step slows down once its buffers
+# outgrow the caches (0: the whole share at once; GPUs always take their whole share).
 EVENT_LANES = 16
 BATCH_FLAGS = True
+DEVICE_ROWS = 512
 
 
 def _any(x):
@@ -388,6 +392,24 @@ def _run(scn: Scenario, n_steps: int, record: bool, token):
     return met, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj) if record else None)
 
 
+def _pad_rows(tree, pad: int):
+    """``tree`` with its last row repeated ``pad`` more times (leading axis of every leaf)."""
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree) if pad else tree
+
+
+def _run_tiles(scn: Scenario, n_steps: int, record: bool, token, rows: int):
+    """:func:`_run` of a batch in the fewest equal tiles of at most ``rows`` rows, one after the
+    other (a ``lax.map``; the last row repeated to fill them); ``rows`` 0: all at once."""
+    B = jax.tree.leaves(scn)[0].shape[0]
+    if not rows or B <= rows:
+        return _run(scn, n_steps, record, token)
+    n = -(-B // rows)
+    size = -(-B // n)
+    tiles = jax.tree.map(lambda x: x.reshape((n, size) + x.shape[1:]), _pad_rows(scn, n * size - B))
+    out = jax.lax.map(lambda tile: _run(tile, n_steps, record, token), tiles)
+    return jax.tree.map(lambda x: x.reshape((n * size,) + x.shape[2:])[:B], out)
+
+
 @partial(jax.jit, static_argnames=("n_steps", "record"))
 def rollout(scn: Scenario, n_steps: int, record: bool = False, token=None):
     """Run ``n_steps`` steps of the hybrid closed loop; returns ``(metrics, trajectory)``.
@@ -407,8 +429,8 @@ def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=Non
 
     The batch is padded to a multiple of the device count (repeating its last row), split
     across ``devices`` (default ``jax.devices()``: every core with pmlum_jax's host settings,
-    or every GPU; each device runs its share alone, ``shard_map``) and the results are
-    returned unpadded; a row's result does not depend on the batch it runs in. Without
+    or every GPU; each device runs its share alone, ``shard_map``, a CPU in tiles of at most
+    :data:`DEVICE_ROWS` rows) and the results are returned unpadded; a row's result does not depend on the batch it runs in. Without
     ``record`` only the metrics are returned and nothing is stored per step. The vector
     field's intermediates pass fusion barriers (:func:`materialize`), whose token is given
     here as a run-time argument so that the compiler cannot fold it.
@@ -416,8 +438,7 @@ def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=Non
     devices = tuple(jax.devices() if devices is None else devices)
     B = jax.tree.leaves(scn)[0].shape[0]
     pad = (-B) % len(devices)
-    if pad:
-        scn = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), scn)
+    scn = _pad_rows(scn, pad)
     out = _rollout_batch(scn, n_steps, record, jnp.ones((), jnp.int32), jax.sharding.Mesh(np.array(devices), ("rows",)))
     return jax.tree.map(lambda x: x[:B], out) if pad else out
 
@@ -425,9 +446,14 @@ def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=Non
 @partial(jax.jit, static_argnames=("n_steps", "record", "mesh"))
 def _rollout_batch(scn, n_steps, record, token, mesh):
     rows, every = jax.sharding.PartitionSpec("rows"), jax.sharding.PartitionSpec()
-    # check_vma off: the batch-level flags (Flags) are per device, which is what is meant
+    tile = DEVICE_ROWS if mesh.devices.flat[0].platform == "cpu" else 0
+    # check_vma off: the batch-level flags (Flags) are per device (per tile), which is what is meant
     run = jax.shard_map(
-        lambda s, tok: _run(s, n_steps, record, tok), mesh=mesh, in_specs=(rows, every), out_specs=rows, check_vma=False
+        lambda s, tok: _run_tiles(s, n_steps, record, tok, tile),
+        mesh=mesh,
+        in_specs=(rows, every),
+        out_specs=rows,
+        check_vma=False,
     )
     met, traj = run(scn, token)
     return (met, traj) if record else met

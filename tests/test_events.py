@@ -81,6 +81,21 @@ def test_vmap_of_rollout_equals_rollout_batch():
         np.testing.assert_array_equal(np.asarray(by_vmap[k]), np.asarray(v), err_msg=k)
 
 
+def test_tiles_give_every_row_its_bits(monkeypatch):
+    """A device's share run in tiles (of 3 rows here, the last one padded) gives the metrics and
+    trajectories of running it at once; ``rollout_batch`` tiles on a CPU."""
+    batch = S.stack(_mixed_rows()[0])  # 7 rows: 3 tiles of 3, 2 of them padding
+    run = lambda rows: jax.jit(partial(S._run_tiles, n_steps=N_STEPS, record=True, token=None, rows=rows))(batch)  # noqa: E731
+    whole, tiled = run(0), run(3)
+    assert whole[0]["n_cycles"].max() > 0 and whole[1][0].shape == (7, N_STEPS, 3)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(tiled), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    seen, real = [], S._run_tiles
+    monkeypatch.setattr(S, "_run_tiles", lambda *a: seen.append(a[-1]) or real(*a))
+    S.rollout_batch(S.stack(_mixed_rows()[0][:3] * len(jax.devices())), 7)  # a new shape: traced
+    assert seen == [S.DEVICE_ROWS] and S.DEVICE_ROWS > 0
+
+
 def test_metrics_bits_do_not_depend_on_the_batch():
     """Every metric of a row is the same in a batch of 4096 and alone; the endpoint error was
     not (XLA's dot, sin and norm round differently in large batches; the unrolled form does not)."""
