@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pmlum_jax import simulation
 from pmlum_jax.simulation import _rollout_batch, rollout
 
 FREE = {  # instructions that move or name data: no element-op
@@ -121,8 +122,9 @@ class Module:
 
 def step_cost(scn, n_steps: int = 10) -> Cost:
     """Kernels, element-ops and bytes per trajectory-step of ``rollout_batch`` on ``scn``, as
-    compiled for one device (a device's shard: the batch ``scn`` has)."""
-    lanes = jax.tree.leaves(scn)[0].shape[0]
+    compiled for one device (a device's shard: the batch ``scn`` has; kernels per step of one
+    of its tiles, :func:`pmlum_jax.simulation.tiling`)."""
+    lanes = simulation.tiling(jax.tree.leaves(scn)[0].shape[0], simulation.DEVICE_ROWS)[1]
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("rows",))
     text = _rollout_batch.lower(scn, n_steps, False, jnp.ones((), jnp.int32), mesh).compile().as_text()
     m = Module(text)

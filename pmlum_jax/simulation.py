@@ -397,14 +397,20 @@ def _pad_rows(tree, pad: int):
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree) if pad else tree
 
 
+def tiling(batch: int, rows: int) -> tuple[int, int]:
+    """``(tiles, rows per tile)`` of :func:`_run_tiles`: the fewest equal tiles of at most
+    ``rows`` rows (``rows`` 0: one tile)."""
+    n = -(-batch // rows) if rows else 1
+    return n, -(-batch // n)
+
+
 def _run_tiles(scn: Scenario, n_steps: int, record: bool, token, rows: int):
-    """:func:`_run` of a batch in the fewest equal tiles of at most ``rows`` rows, one after the
-    other (a ``lax.map``; the last row repeated to fill them); ``rows`` 0: all at once."""
+    """:func:`_run` of a batch in the tiles of :func:`tiling`, one after the other (a
+    ``lax.map``; the last row repeated to fill them)."""
     B = jax.tree.leaves(scn)[0].shape[0]
-    if not rows or B <= rows:
+    n, size = tiling(B, rows)
+    if n == 1:
         return _run(scn, n_steps, record, token)
-    n = -(-B // rows)
-    size = -(-B // n)
     tiles = jax.tree.map(lambda x: x.reshape((n, size) + x.shape[1:]), _pad_rows(scn, n * size - B))
     out = jax.lax.map(lambda tile: _run(tile, n_steps, record, token), tiles)
     return jax.tree.map(lambda x: x.reshape((n * size,) + x.shape[2:])[:B], out)
@@ -430,10 +436,11 @@ def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=Non
     The batch is padded to a multiple of the device count (repeating its last row), split
     across ``devices`` (default ``jax.devices()``: every core with pmlum_jax's host settings,
     or every GPU; each device runs its share alone, ``shard_map``, a CPU in tiles of at most
-    :data:`DEVICE_ROWS` rows) and the results are returned unpadded; a row's result does not depend on the batch it runs in. Without
-    ``record`` only the metrics are returned and nothing is stored per step. The vector
-    field's intermediates pass fusion barriers (:func:`materialize`), whose token is given
-    here as a run-time argument so that the compiler cannot fold it.
+    :data:`DEVICE_ROWS` rows) and the results are returned unpadded; a row's result does not
+    depend on the batch it runs in. Without ``record`` only the metrics are returned and
+    nothing is stored per step. The vector field's intermediates pass fusion barriers
+    (:func:`materialize`), whose token is given here as a run-time argument so that the
+    compiler cannot fold it.
     """
     devices = tuple(jax.devices() if devices is None else devices)
     B = jax.tree.leaves(scn)[0].shape[0]
