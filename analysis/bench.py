@@ -323,9 +323,10 @@ def bench_turns(batch: int, rounds: int) -> pd.DataFrame:
 
 
 def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
-    """:func:`analysis.hlo.step_cost` of one device's shard of the batch-4096 bench (float64 and
-    float32) and of the single run (batch 1, no fusion barriers), with the arithmetic rate and
-    the fraction of the AVX arithmetic peak at the measured ``rates`` ({(dtype name, batch): rate})."""
+    """:func:`analysis.hlo.step_cost` of one device's shard (per row of its tiles) of the
+    batch-4096 bench (float64 and float32) and of the single run (batch 1, no fusion
+    barriers), with the arithmetic rate and the fraction of the AVX arithmetic peak at the
+    measured ``rates`` ({(dtype name, batch): rate})."""
     ghz = hlo.clock_ghz()
     rows = []
     for name, dtype, batch in (("float64", jnp.float64, 4096), ("float32", jnp.float32, 4096), ("float64", None, 1)):
@@ -640,7 +641,8 @@ def main(argv=None) -> dict:
         "",
         "## Where the time goes",
         "",
-        "Read from the HLO XLA compiles for one device's shard (`analysis/hlo.py`): kernels (fusions and other "
+        "Read from the HLO XLA compiles for one device's shard (`analysis/hlo.py`): kernels per step of one of its "
+        "tiles (fusions and other "
         "non-trivial instructions) per step, element-ops (arithmetic, comparisons, selects inside them, "
         "recomputation included) and bytes read and written by the kernels, per trajectory-step. A conditional "
         "runs one branch, so each count is the range from the cheapest to the dearest branch of every one. "

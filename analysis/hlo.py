@@ -124,8 +124,8 @@ def step_cost(scn, n_steps: int = 10) -> Cost:
     """Kernels, element-ops and bytes per trajectory-step of ``rollout_batch`` on ``scn``, as
     compiled for one device (a device's shard: the batch ``scn`` has; kernels per step of one
     of its tiles, :func:`pmlum_jax.simulation.tiling`)."""
-    lanes = simulation.tiling(jax.tree.leaves(scn)[0].shape[0], simulation.DEVICE_ROWS)[1]
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("rows",))
+    lanes = simulation.tiling(jax.tree.leaves(scn)[0].shape[0], simulation.device_rows(jax.devices()[0].platform))[1]
     text = _rollout_batch.lower(scn, n_steps, False, jnp.ones((), jnp.int32), mesh).compile().as_text()
     m = Module(text)
     return m.cost(m.step_body(), lanes)

@@ -92,7 +92,7 @@ def materialize(tree, token):
 
 class Flags(NamedTuple):
     """Batch-level facts of one step, each True if it holds for any trajectory of the batch
-    (a device's shard): work that no trajectory needs is skipped by a ``lax.cond``, whose
+    (a device's shard, or a tile of it): work that no trajectory needs is skipped by a ``lax.cond``, whose
     branches give every trajectory the same result, so a row does not depend on its batch."""
 
     steering: jnp.ndarray  # some trajectory is in a cycle (u of eq. 33 is needed)
@@ -214,13 +214,14 @@ def _init(scn: Scenario) -> Carry:
 
 
 # Trace-time settings of the batch-level step (a re-trace, e.g. after jax.clear_caches(), applies
-# a change); they change the work done, never a result. EVENT_LANES: per device, the rows whose
+# a change); they change the work done, never a result. EVENT_LANES: per tile, the rows whose
 # mode update is computed apart (:func:`_on_event_lanes`; 0: every row, every step). BATCH_FLAGS
 # False: no work is skipped by the :class:`Flags` (every row does all of it, as alone in a batch
 # that needs everything).
 # DEVICE_ROWS: on CPU, the most rows a device advances at once; a larger share runs as equal
 # tiles one after the other (:func:`_run_tiles`), as XLA's step slows down once its buffers
-# outgrow the caches (0: the whole share at once; GPUs always take their whole share).
+# outgrow the caches (0: the whole share at once; GPUs always take their whole share,
+# :func:`device_rows`).
 EVENT_LANES = 16
 BATCH_FLAGS = True
 DEVICE_ROWS = 512
@@ -397,10 +398,15 @@ def _pad_rows(tree, pad: int):
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree) if pad else tree
 
 
+def device_rows(platform: str) -> int:
+    """The most rows a device of ``platform`` advances at once (0: all of its share)."""
+    return DEVICE_ROWS if platform == "cpu" else 0
+
+
 def tiling(batch: int, rows: int) -> tuple[int, int]:
     """``(tiles, rows per tile)`` of :func:`_run_tiles`: the fewest equal tiles of at most
     ``rows`` rows (``rows`` 0: one tile)."""
-    n = -(-batch // rows) if rows else 1
+    n = max(1, -(-batch // rows)) if rows else 1
     return n, -(-batch // n)
 
 
@@ -453,7 +459,7 @@ def rollout_batch(scn: Scenario, n_steps: int, record: bool = False, devices=Non
 @partial(jax.jit, static_argnames=("n_steps", "record", "mesh"))
 def _rollout_batch(scn, n_steps, record, token, mesh):
     rows, every = jax.sharding.PartitionSpec("rows"), jax.sharding.PartitionSpec()
-    tile = DEVICE_ROWS if mesh.devices.flat[0].platform == "cpu" else 0
+    tile = device_rows(mesh.devices.flat[0].platform)
     # check_vma off: the batch-level flags (Flags) are per device (per tile), which is what is meant
     run = jax.shard_map(
         lambda s, tok: _run_tiles(s, n_steps, record, tok, tile),

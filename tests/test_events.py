@@ -81,19 +81,25 @@ def test_vmap_of_rollout_equals_rollout_batch():
         np.testing.assert_array_equal(np.asarray(by_vmap[k]), np.asarray(v), err_msg=k)
 
 
+@pytest.mark.skipif(jax.devices()[0].platform != "cpu", reason="only CPU devices run their share in tiles")
 def test_tiles_give_every_row_its_bits(monkeypatch):
-    """A device's share run in tiles (of 3 rows here, the last one padded) gives the metrics and
-    trajectories of running it at once; ``rollout_batch`` tiles on a CPU."""
-    batch = S.stack(_mixed_rows()[0])  # 7 rows: 3 tiles of 3, 2 of them padding
-    run = lambda rows: jax.jit(partial(S._run_tiles, n_steps=N_STEPS, record=True, token=None, rows=rows))(batch)  # noqa: E731
+    """The batched rollout with a device's share in tiles (7 rows per device in tiles of 3, the
+    last one filled with 2 copies) gives the metrics and trajectories of one pass over it."""
+    rows = _mixed_rows()[0] * len(jax.devices())  # the 7 mixed rows on every device
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
+    seen, tiling = [], S.tiling
+    monkeypatch.setattr(S, "tiling", lambda b, r: seen.append((b, r)) or tiling(b, r))
+
+    def run(tile_rows):  # under DEVICE_ROWS = tile_rows: a new function, so a new trace
+        monkeypatch.setattr(S, "DEVICE_ROWS", tile_rows)
+        fresh = jax.jit(lambda *a: S._rollout_batch.__wrapped__(*a), static_argnums=(1, 2, 4))
+        return fresh(S.stack(rows), N_STEPS, True, jnp.ones((), jnp.int32), mesh)
+
     whole, tiled = run(0), run(3)
-    assert whole[0]["n_cycles"].max() > 0 and whole[1][0].shape == (7, N_STEPS, 3)
+    assert seen == [(7, 0), (7, 3)] and tiling(7, 3) == (3, 3)
+    assert whole[0]["n_cycles"].max() > 0 and whole[1][0].shape == (len(rows), N_STEPS, 3)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(tiled), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    seen, real = [], S._run_tiles
-    monkeypatch.setattr(S, "_run_tiles", lambda *a: seen.append(a[-1]) or real(*a))
-    S.rollout_batch(S.stack(_mixed_rows()[0][:3] * len(jax.devices())), 7)  # a new shape: traced
-    assert seen == [S.DEVICE_ROWS] and S.DEVICE_ROWS > 0
 
 
 def test_metrics_bits_do_not_depend_on_the_batch():
