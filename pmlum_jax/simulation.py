@@ -92,8 +92,9 @@ def materialize(tree, token):
 
 class Flags(NamedTuple):
     """Batch-level facts of one step, each True if it holds for any trajectory of the batch
-    (a device's shard, or a tile of it): work that no trajectory needs is skipped by a ``lax.cond``, whose
-    branches give every trajectory the same result, so a row does not depend on its batch."""
+    (a device's shard, or a tile of it): work that no trajectory needs is skipped by a
+    ``lax.cond``, whose branches give every trajectory the same result, so a row does not
+    depend on its batch."""
 
     steering: jnp.ndarray  # some trajectory is in a cycle (u of eq. 33 is needed)
     disturbed: jnp.ndarray  # some trajectory has a disturbance or an observer estimate
