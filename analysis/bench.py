@@ -222,12 +222,13 @@ def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> 
 
 
 SHIPPED = "batch-level step (as shipped)"
+NO_TILES = "a device's whole share at once, no tiles (DEVICE_ROWS = 0)"
 LEVERS = {  # name: the trace-time settings of pmlum_jax.simulation it changes from the shipped ones
     SHIPPED: {},
     "mode update on every row (EVENT_LANES = 0)": dict(EVENT_LANES=0),
     "no batch-level skips (BATCH_FLAGS = False)": dict(BATCH_FLAGS=False),
     "neither: every row does all the work": dict(EVENT_LANES=0, BATCH_FLAGS=False),
-    "a device's whole share at once, no tiles (DEVICE_ROWS = 0)": dict(DEVICE_ROWS=0),
+    NO_TILES: dict(DEVICE_ROWS=0),
 }
 
 
@@ -239,7 +240,7 @@ def bench_levers(batch: int, n_steps: int, repeats: int, names=tuple(LEVERS)) ->
     mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
     scn = jax.device_put(scn, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rows")))
     token = jnp.ones((), jnp.int32)
-    shipped = {k: getattr(simulation, k) for k in ("EVENT_LANES", "BATCH_FLAGS", "DEVICE_ROWS")}
+    shipped = {k: getattr(simulation, k) for settings in LEVERS.values() for k in settings}
     compiled, compile_s = {}, {}
     try:
         for name in names:
@@ -501,9 +502,7 @@ def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
         extra["turns"] = bench_turns(4096, 2 * repeats + 1)
-        tiles = bench_levers(
-            32768, steps // 5, 2 * repeats + 1, (SHIPPED, "a device's whole share at once, no tiles (DEVICE_ROWS = 0)")
-        )
+        tiles = bench_levers(32768, steps // 5, 2 * repeats + 1, (SHIPPED, NO_TILES))
         extra["levers"] = pd.concat([bench_levers(4096, steps, 2 * repeats + 1), tiles], ignore_index=True)
         extra["settings"] = bench_settings(4096, steps, repeats)
         extra["cache"] = bench_cache(4096, steps, 10_000, 150.0)
