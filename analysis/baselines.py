@@ -909,7 +909,21 @@ def measure(
     return out
 
 
-if __name__ == "__main__":  # python -m analysis.baselines
+def main(argv=None):
+    """``python -m analysis.baselines [--quick] [--out DIR]``: :func:`measure`, printed as JSON
+    and, with ``--out``, written to ``DIR/baselines.json``; ``--quick``: batch 64, 50 steps, one
+    repeat (a smoke test; the rates mean nothing)."""
     import json
 
-    print(json.dumps(measure(), indent=1, default=str))
+    from ._common import out_dir, parser
+
+    a = parser(__doc__).parse_args(argv)
+    res = measure(64, 50, 1) if a.quick else measure()
+    text = json.dumps(res, indent=1, default=str)
+    print(text)
+    if a.out:
+        (out_dir(a) / "baselines.json").write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

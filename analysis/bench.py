@@ -44,9 +44,10 @@ from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_ba
 from pmlum_jax.sweep import run_sweep
 
 from . import hlo
-from ._common import ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser
+from ._common import DOCS, ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser
 
 NAME = "performance"
+NOTES = DOCS / NAME / "notes.md"  # the hand-written part of the page
 QD = np.array(PAPER["AAP1"]["q_d"])
 Q0 = np.array(PAPER["AAP1"]["q0"])
 DT = 0.01
@@ -656,7 +657,8 @@ def main(argv=None) -> dict:
             f"At batch 1 the JAX loop runs {r[('jax float64', 1)]:.3g} trajectory-steps/s, "
             f"{r[('jax float64', 1)] / ref['numpy vectorised RK4']:.2g} x the vectorised NumPy baseline."
         )
-    lines += [""] + notes + ["", f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv)."]
+    lines += [""] + notes + ["", f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv).", ""]
+    lines += [NOTES.read_text().rstrip("\n")]  # hand-written, kept beside the generated tables
     lines += footer("bench", a.quick, clock())
     (out / f"{NAME}.md").write_text("\n".join(lines))
     print("\n".join(lines))

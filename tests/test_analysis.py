@@ -1,6 +1,7 @@
 """The study scripts of analysis/ in their --quick mode (so they cannot rot), and the README
 against what the code generates (the option table) and what the repository holds (its links)."""
 
+import json
 import re
 import sys
 from pathlib import Path
@@ -124,6 +125,7 @@ def test_tuning_quick(tmp_path):
         _image(tmp_path / "tuning" / name)
 
 
+@pytest.mark.slow  # a benchmark, even in its quick mode (34 s)
 def test_bench_quick(tmp_path):
     from analysis import bench
 
@@ -134,6 +136,16 @@ def test_bench_quick(tmp_path):
     assert {"jax float64", *bench.BASELINES} <= set(t["impl"])
     assert (t["rate"] > 0).all() and (t["run_s"] > 0).all()
     assert res["extra"]["numpy baseline model vs pmlum_jax.model (max abs diff)"] < 1e-12
+    assert bench.NOTES.read_text().strip() in text  # the hand-written notes stay on the page
+
+
+@pytest.mark.slow
+def test_baselines_quick_writes_to_out(tmp_path, capsys):
+    from analysis import baselines
+
+    baselines.main(["--quick", "--out", str(tmp_path)])
+    res = json.loads((tmp_path / "baselines.json").read_text())
+    assert res["batch"] == 64 and res["n_steps"] == 50 and res["numpy_hybrid"]["rate"] > 0
 
 
 @pytest.mark.slow

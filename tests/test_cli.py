@@ -49,3 +49,43 @@ def test_paper_table_t1_is_the_closed_form_and_disturbance_blocks_the_switch():
     # a constant 0.002 N m on every joint leaves a steady error above e1 = 1e-4: no S_a
     assert df.loc[df["case"] == "C", "t1"].isna().all()
     assert (df.loc[df["case"] == "C", "status"] == "not_switched").all()
+
+
+def test_sigterm_stops_a_command_as_ctrl_c_does_with_exit_143(monkeypatch, capsys):
+    import os
+    import signal
+
+    from pmlum_jax.cli import simulate
+
+    def killed(a):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not interrupt the command")
+
+    monkeypatch.setattr(simulate, "cmd_simulate", killed)
+    assert main(["simulate"]) == 143
+    assert capsys.readouterr().err == "pmlum: terminated\n"
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is the command's only
+
+
+def test_sigterm_in_a_sweep_records_the_interruption(tmp_path, monkeypatch, capsys):
+    import os
+    import signal
+
+    from pmlum_jax.sweep import run
+
+    (tmp_path / "s.toml").write_text(
+        'name = "t"\npreset = "AAP1"\n[run]\ndt = 0.01\nt_final = 0.5\nsamples = 4\nchunk_size = 2\n'
+        "[axes.q0_3]\nuniform = [0.5, 1.1]\n"
+    )
+    write = run._write_atomic
+
+    def write_then_terminate(*args, **kwargs):  # the first chunk is written, then SIGTERM arrives
+        write(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(run, "_write_atomic", write_then_terminate)
+    assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--no-progress"]) == 143
+    err = capsys.readouterr().err
+    assert err.startswith("pmlum: terminated: 2 of 4 rows done") and err.count("\n") == 1
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["rows_done"] == 2

@@ -1,6 +1,7 @@
-"""Command line: ``pmlum simulate``, ``pmlum paper`` (and the commands of later modules).
+"""Command line of pmlum_jax: simulate, sweep, report, map and tune the two-stage control of AmP arms.
 
-Every user error is reported as one line ``pmlum: error: ...`` with exit code 2.
+Every user error is reported as one line ``pmlum: error: ...`` with exit code 2; Ctrl-C and
+SIGTERM stop a command cleanly (one line, exit 130 or 143).
 
 One module per command group holds its argparse code and its ``cmd_*`` function:
 :mod:`.simulate` (``simulate``, ``paper``), :mod:`.sweep`, :mod:`.report`,
@@ -13,8 +14,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
+from ..errors import Terminated
 from . import report, roa, simulate, sweep, tune
 
 _GROUPS = (simulate, sweep, report, roa, tune)
@@ -28,11 +31,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _terminate(signum, frame):
+    """SIGTERM raises where the command is, so it stops as on Ctrl-C (a command that re-raises
+    its own ``KeyboardInterrupt`` keeps the ``Terminated`` as its context)."""
+    raise Terminated()
+
+
 def main(argv=None):
     """Run one command; returns the exit status: 0, 2 (a user error, one line on stderr),
-    130 (interrupted by Ctrl-C, one line) or 141 (stdout closed early, e.g. piped into ``head``)."""
+    130 (interrupted by Ctrl-C, one line), 143 (SIGTERM, handled as Ctrl-C) or 141 (stdout
+    closed early, e.g. piped into ``head``)."""
     parser = build_parser()
     a = parser.parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         a.func(a)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
@@ -44,9 +55,12 @@ def main(argv=None):
         return 141
     except KeyboardInterrupt as e:
         msg = str(e)
-        print(f"pmlum: interrupted{': ' + msg if msg else ''}", file=sys.stderr)
-        return 130
+        how = "terminated" if isinstance(e, Terminated) or isinstance(e.__context__, Terminated) else "interrupted"
+        print(f"pmlum: {how}{': ' + msg if msg else ''}", file=sys.stderr)
+        return 143 if how == "terminated" else 130
     except (ValueError, OSError) as e:
         print(f"pmlum: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0

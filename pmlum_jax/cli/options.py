@@ -61,3 +61,14 @@ def control_from_args(a, skip=()) -> dict:
         for name, value in zip(("eta1", "eta2"), eta):
             given[name] = value if given[name] is None else given[name]
     return {k: v for k, v in given.items() if v is not None}
+
+
+def horizon_steps(t_final, dt, t_flag="--t-final", dt_flag="--dt") -> int:
+    """The step count of a horizon given by two flags, checked as a sweep's ``t_final`` and
+    ``dt`` are (:func:`~pmlum_jax.simulation.n_steps_for`), the message naming the flags."""
+    from ..simulation import n_steps_for
+
+    try:
+        return n_steps_for(t_final, dt)
+    except UserError as e:
+        raise UserError(str(e).replace("'t_final'", f"'{t_flag}'").replace("'dt'", f"'{dt_flag}'")) from None

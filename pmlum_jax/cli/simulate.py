@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
-from ..errors import UserError
-from ..io import new_out_dir
+from ..io import new_out_dir, prepare_out_dir
 from ..sweep import read_params
-from .options import add_control_options, control_from_args, floats
+from .options import add_control_options, control_from_args, floats, horizon_steps
+
+PAPER_SKIP = ("P", "D")  # each paper case has its own gains
 
 
 def add_case_options(p: argparse.ArgumentParser):
@@ -102,14 +102,11 @@ def cmd_simulate(a):
     import pandas as pd
 
     from .. import __version__
-    from ..io import prepare_out_dir, write_json
+    from ..io import write_json
     from ..plots import plot_trajectory
-    from ..simulation import n_steps_for, simulate
+    from ..simulation import simulate
 
-    try:  # the horizon first: a t_final that is not a whole number of steps is refused
-        n_steps = n_steps_for(a.t_final, a.dt)
-    except UserError as e:
-        raise UserError(str(e).replace("'t_final'", "'--t-final'").replace("'dt'", "'--dt'")) from None
+    n_steps = horizon_steps(a.t_final, a.dt)  # first: a t_final that is not a whole number of steps is refused
     scn, meta = case_from_args(a)
     out = prepare_out_dir(
         a.out if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}"), overwrite=a.overwrite
@@ -202,15 +199,16 @@ def _resolved_settings(a, scn, meta, n_steps) -> dict:
 def cmd_paper(a):
     from ..paper import paper_table, table_markdown
 
+    horizon_steps(a.t_final, a.dt)
+    ctrl = control_from_args(a, skip=PAPER_SKIP)
+    out = prepare_out_dir(a.out if a.out else new_out_dir("paper"), overwrite=a.overwrite)
     df = paper_table(
         t_final=a.t_final,
         dt=a.dt,
         dist_joints=_dist_joints(a.dist_joints),
         profile=a.profile or "paper",
-        **control_from_args(a),
+        **ctrl,
     )
-    out = Path(a.out) if a.out else new_out_dir("paper")
-    out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / "paper_table.csv", index=False)
     md = table_markdown(df)
     (out / "paper_table.md").write_text(md + "\n")
@@ -218,23 +216,28 @@ def cmd_paper(a):
     print(f"wrote {out}/paper_table.csv, paper_table.md")
 
 
-def register(sub):
-    """Add ``pmlum simulate`` and ``pmlum paper`` to the ``pmlum`` subparsers."""
-    s = sub.add_parser("simulate", help="run one paper case (with overrides), write summary, trajectory, figure")
-    add_case_options(s)
-    s.add_argument(
+def add_out_options(p: argparse.ArgumentParser):
+    """``--out`` (default: a new folder under results/) and ``--overwrite``."""
+    p.add_argument(
         "--out",
         help="output folder (default: a new folder under results/); "
         "a folder that holds files is refused unless --overwrite",
     )
-    s.add_argument("--overwrite", action="store_true", help="replace the results in an existing --out folder")
+    p.add_argument("--overwrite", action="store_true", help="replace the results in an existing --out folder")
+
+
+def register(sub):
+    """Add ``pmlum simulate`` and ``pmlum paper`` to the ``pmlum`` subparsers."""
+    s = sub.add_parser("simulate", help="run one paper case (with overrides), write summary, trajectory, figure")
+    add_case_options(s)
+    add_out_options(s)
     s.set_defaults(func=cmd_simulate)
     s = sub.add_parser("paper", help="run the paper's 12 cases and write the comparison table")
     s.add_argument("--t-final", type=float, default=150.0, help="horizon [s] (default 150)")
     s.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
-    add_control_options(s, skip=("P", "D"))
+    add_control_options(s, skip=PAPER_SKIP)
     s.add_argument(
         "--dist-joints", default="all", help="joints carrying case C's torque: all, active, passive, or '1,3' (1-based)"
     )
-    s.add_argument("--out", help="output folder (default: a new folder under results/)")
+    add_out_options(s)
     s.set_defaults(func=cmd_paper)
