@@ -23,13 +23,22 @@ def register(sub):
     p.add_argument(
         "--params", help="TOML file whose [base] table overrides the definition's (e.g. tuned.toml from 'pmlum tune')"
     )
+    p.add_argument(
+        "--max-memory",
+        type=float,
+        metavar="GB",
+        help="memory the sweep's rows and results may take (default: what this machine has available now); "
+        "a larger sweep is refused before any row is built",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_sweep)
 
 
 def cmd_sweep(a):
     params = read_params(a.params) if a.params else None
-    d = load_definition(a.file, params)
+    if a.max_memory is not None and not a.max_memory > 0:
+        raise UserError(f"'--max-memory' must be a number of GB > 0, got {a.max_memory:g}")
+    d = load_definition(a.file, params, max_bytes=None if a.max_memory is None else a.max_memory * 1e9)
     for key in params or ():
         shadow = [ax for ax in d.axes if ax == key or (key in ("P", "D") and ax.startswith(key + "_"))]
         if shadow:

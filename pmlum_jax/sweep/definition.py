@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -163,20 +164,26 @@ def axis_names(n: int) -> list[str]:
     )
 
 
-def load_definition(source, base=None) -> SweepDefinition:
-    """Resolve a sweep definition (a TOML path, a dict or a :class:`SweepDefinition`) and
-    validate it: rows, base scenarios and every axis value are checked here.
+def load_definition(source, base=None, *, max_bytes=None) -> SweepDefinition:
+    """Resolve a sweep definition and validate it: rows, base scenarios and every axis value
+    are checked here.
 
+    ``source``: a TOML path, a dict in the TOML's layout, the ``definition`` a result folder's
+    ``manifest.json`` holds (:meth:`SweepDefinition.to_dict`) or a :class:`SweepDefinition`.
     ``base``: entries that replace the definition's ``[base]`` ones (e.g. the ``[base]`` of a
-    ``pmlum tune`` result). Raises :class:`~pmlum_jax.errors.UserError` naming the file and the
-    key before any computation.
+    ``pmlum tune`` result). ``max_bytes``: the memory a sweep's rows and results may take
+    (default: what the machine has available now, :func:`available_memory`); a larger sweep is
+    refused, from its row count, before any row is built. Raises
+    :class:`~pmlum_jax.errors.UserError` naming the file and the key before any computation.
     """
     if isinstance(source, SweepDefinition):
         if not base:
             return source
-        return load_definition(dict(source.raw, base=dict(source.raw.get("base", {}), **base)))
+        return load_definition(dict(source.raw, base=dict(source.raw.get("base", {}), **base)), max_bytes=max_bytes)
     if isinstance(source, (str, Path)):
         where, raw = str(source), read_toml(source)
+    elif isinstance(source, dict) and "source" in source:  # a manifest's definition (to_dict)
+        where, raw = str(source["source"]), from_manifest(source)
     else:
         where, raw = "<dict>", dict(source)
     if base:
@@ -234,6 +241,7 @@ def load_definition(source, base=None) -> SweepDefinition:
             f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")
         ) from None
     d["run"] = RunSettings(**run)
+    _check_size(raw, run["samples"], max_bytes, fail)
 
     base = raw.get("base", {})
     if not isinstance(base, dict):
@@ -282,6 +290,92 @@ def load_definition(source, base=None) -> SweepDefinition:
                 raise UserError(f"{where}: [base] {e}") from None
     check_rows(sweep, sweep.rows, fail)
     return sweep
+
+
+def from_manifest(d: dict) -> dict:
+    """The TOML table of a definition written by :meth:`SweepDefinition.to_dict` (a result
+    folder's ``manifest["definition"]``): the same rows, so the same :attr:`~SweepDefinition.hash`."""
+    raw = {k: v for k, v in d.items() if k in TOP_KEYS}
+    if "arm" in raw:
+        raw.pop("case", None)  # to_dict writes the default case; an explicit [arm] takes none
+    axes = {}
+    for name, ax in dict(d.get("axes", {})).items():
+        kind = ax.get("kind") if isinstance(ax, dict) else None
+        if kind == "grid":
+            axes[name] = {"values": list(ax["values"])} | ({"zip": ax["zip"]} if ax.get("zip") is not None else {})
+        elif kind == "uniform":
+            axes[name] = {"uniform": [ax["low"], ax["high"]]}
+        elif kind == "normal":
+            axes[name] = {"normal": {k: ax[k] for k in ("mean", "std", "low", "high")}}
+        else:
+            axes[name] = ax  # not of to_dict's form: load_definition names it
+    raw["axes"] = axes
+    return raw
+
+
+# Bytes per row per column of the rows table and the results (float64), and for each row's
+# status string, with the copies a sweep makes (concatenating its chunks): see _check_size.
+COLUMN_BYTES = 16
+ROW_BYTES = 240
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation now (Linux ``MemAvailable``, else the free
+    physical pages); ``None`` when this platform does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def estimate_rows(raw: dict, samples: int) -> tuple[int, str]:
+    """The row count of a definition's table (before its axes are built) and the key that
+    contributes most to it (``run.samples`` or an axis)."""
+    lengths, zipped = {}, {}
+    for name, spec in dict(raw.get("axes", {})).items():
+        n = 1
+        if isinstance(spec, dict):
+            if isinstance(spec.get("values"), list):
+                n = len(spec["values"])
+            elif isinstance(spec.get("linspace"), list) and len(spec["linspace"]) == 3:
+                c = spec["linspace"][2]
+                n = c if isinstance(c, int) and not isinstance(c, bool) and c > 0 else 1
+            if "zip" in spec:
+                zipped[str(spec["zip"])] = max(zipped.get(str(spec["zip"]), 1), n)
+                continue
+        lengths[f"axes.{name}"] = n
+    factors = dict(lengths, **{f"zip '{k}'": v for k, v in zipped.items()}, **{"run.samples": samples})
+    return int(np.prod([float(v) for v in factors.values()])), max(factors, key=factors.get)
+
+
+def sweep_bytes(n_rows: int, n_axes: int, n_links: int) -> int:
+    """Memory a sweep of ``n_rows`` rows takes for its rows table and results: the rows' columns
+    (``row``, ``seed``, the axes) and the results' (those and 12 metrics, ``n_links`` final
+    errors, the status), measured on CPython/pandas as :data:`COLUMN_BYTES` per value with the
+    copies the sweep makes, plus :data:`ROW_BYTES` per row for the status strings and the
+    random draws' work space."""
+    return n_rows * (COLUMN_BYTES * (2 * (2 + n_axes) + 12 + n_links) + ROW_BYTES)
+
+
+def _check_size(raw, samples, max_bytes, fail):
+    n_rows, key = estimate_rows(raw, samples)
+    n_links = max([len(a) for a in PRESETS.values()] + [len(raw.get("arm", {}).get("m", []))])
+    need = sweep_bytes(n_rows, len(raw.get("axes", {})), n_links)
+    limit = available_memory() if max_bytes is None else max_bytes
+    if limit is not None and need > limit:
+        fail(
+            key,
+            f"makes {n_rows:,} rows, about {need / 1e9:.3g} GB for their table and results, more than the "
+            f"{limit / 1e9:.3g} GB {'available on this machine' if max_bytes is None else 'allowed'}; "
+            f"make fewer rows or split the sweep (--max-memory GB sets another bound)",
+        )
 
 
 def read_toml(path) -> dict:

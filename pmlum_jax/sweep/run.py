@@ -6,12 +6,20 @@ compiled once per sweep shape, and sharded across the devices). Metrics accumula
 scan carry, nothing is stored per step. Results are written as one Parquet file per chunk,
 atomically, beside a ``manifest.json``; re-running the same definition on the same folder
 skips finished chunks, and an interrupted sweep is marked so in its manifest.
+
+A result folder describes itself: each chunk file records, in its Parquet key-value metadata
+(key ``pmlum_jax``), the hash of its definition, its chunk number and row count, and holds its
+row ids in the ``row`` column. A run refuses a folder whose chunks belong to another definition
+or hold rows other than the ones the definition assigns to them, with or without a manifest;
+:func:`load_results` refuses duplicate or foreign rows (missing chunks, an unfinished sweep,
+are allowed). A lock file (:data:`LOCK_NAME`) keeps a second sweep out of a folder in use.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -25,7 +33,7 @@ from ..errors import UserError
 from ..simulation import STATUSES, rollout_batch
 from ..stats import outcome_summary
 from .definition import SweepDefinition, load_definition
-from .rows import chunk_rows, groups, plan_chunks, rows_scenario
+from .rows import chunk_rows, plan_chunks, rows_scenario
 
 METRICS = (
     "t1",
@@ -41,8 +49,12 @@ METRICS = (
     "q_pl_cycle1",
     "v_pl_cycle1",
 )
-CALIBRATION_STEPS = 50  # steps of the dry run's timing of one chunk
+CALIBRATION_STEPS = 200  # fewest steps of the dry run's timing of each compiled shape (dry_run)
+CALIBRATION_ROW_STEPS = 10**6  # row-steps of that timing, if the horizon has them
 LAYOUT = "balanced"  # how rows are cut into chunks (plan_chunks); a result folder records it
+LOCK_NAME = ".sweep.lock"  # in a result folder: held (an OS file lock) while a sweep writes there
+META_KEY = b"pmlum_jax"  # a chunk file's Parquet key-value metadata: definition hash, chunk, rows
+DASK_CONNECT_TIMEOUT = 10.0  # seconds a Dask scheduler has to answer (--scheduler)
 
 
 def run_chunk(d: SweepDefinition, rows: pd.DataFrame, size: int | None = None) -> pd.DataFrame:
@@ -87,10 +99,85 @@ def _run_local(d, rows, chunks, pending, finish):
         finish(running[0], _collect(*running[1]))
 
 
-def _write_atomic(df: pd.DataFrame, path: Path):
+def _write_atomic(df: pd.DataFrame, path: Path, meta: dict | None = None):
+    """``df`` as a Parquet file, written under a temporary name and renamed; ``meta`` goes into
+    the file's key-value metadata under :data:`META_KEY` (the table's columns are unchanged)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_parquet(tmp, index=False)
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if meta is not None:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), META_KEY: json.dumps(meta).encode()})
+    pq.write_table(table, tmp)
     os.replace(tmp, path)
+
+
+def chunk_meta(path) -> dict | None:
+    """What a chunk file records of its sweep (``hash``, ``chunk``, ``rows``, ``layout``,
+    ``pmlum_jax``), read from its Parquet footer; ``None`` for a chunk written before chunk
+    files recorded it."""
+    import pyarrow.parquet as pq
+
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except Exception as e:  # pyarrow's errors for a truncated or foreign file
+        raise UserError(f"{path} is not a readable Parquet file ({' '.join(str(e).split())[:200]})") from None
+    return json.loads(meta[META_KEY]) if META_KEY in meta else None
+
+
+def _chunk_files(folder: Path) -> dict[int, Path]:
+    """The chunk files of a result folder by chunk number (its file name)."""
+    files = {}
+    for f in sorted((folder / "chunks").glob("chunk_*.parquet")):
+        m = re.fullmatch(r"chunk_(\d+)\.parquet", f.name)
+        if m is None:
+            raise UserError(f"{f} is not a chunk file of a sweep (chunk_NNNNNN.parquet)")
+        files[int(m.group(1))] = f
+    return files
+
+
+def _ids(ids) -> str:
+    """Row ids as short ranges, e.g. ``0-7, 16``."""
+    ids = np.asarray(ids)
+    if len(ids) == 0:
+        return "none"
+    breaks = np.flatnonzero(np.diff(ids) != 1) + 1
+    parts = [f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in np.split(ids, breaks)]
+    return ", ".join(parts[:4]) + (", ..." if len(parts) > 4 else "")
+
+
+def _check_chunks(folder: Path, d: SweepDefinition, chunks: list[np.ndarray], ids_of=None) -> dict:
+    """Check every chunk file of ``folder`` against the definition ``d`` and its chunk plan:
+    each holds exactly the rows ``d`` assigns to its chunk number, and records ``d``'s hash.
+
+    Returns ``{chunk: Path}`` of the files; raises :class:`UserError` (one line) for a chunk of
+    another definition or with other rows, and returns ``None`` in place of the dict when every
+    file is of the older kind that records no hash (the caller decides). ``ids_of(path)`` reads
+    a file's row ids (default: its ``row`` column).
+    """
+    import pyarrow.parquet as pq
+
+    files = _chunk_files(folder)
+    h, row_ids = d.hash, d.rows["row"].to_numpy()
+    legacy = []
+    for i, f in files.items():
+        meta = chunk_meta(f)
+        if meta is None:
+            legacy.append(f)
+        elif meta.get("hash") != h:
+            raise UserError(f"{f} holds results of a different sweep definition (hash {meta.get('hash')} != {h})")
+        if i >= len(chunks):
+            raise UserError(f"{f} is chunk {i}, but the sweep definition has {len(chunks)} chunks")
+        ids = ids_of(f) if ids_of is not None else pq.read_table(f, columns=["row"]).column("row").to_numpy()
+        want = row_ids[chunks[i]]
+        if not np.array_equal(np.asarray(ids), want):
+            raise UserError(
+                f"{f} holds rows {_ids(ids)}, not the rows {_ids(want)} the definition assigns to chunk {i}"
+            )
+    if legacy and len(legacy) < len(files):
+        raise UserError(f"{legacy[0]} records no sweep definition, unlike the other chunks of {folder}")
+    return None if legacy else files
 
 
 def _write_json(obj, path: Path):
@@ -103,6 +190,24 @@ def _chunk_path(out: Path, i: int) -> Path:
     return out / "chunks" / f"chunk_{i:06d}.parquet"
 
 
+def _lock(out: Path):
+    """Hold ``out``'s lock file for the sweep, or refuse at once: another sweep writes there.
+
+    The lock is the OS's (``fcntl`` on Unix, through ``filelock``), released when its process
+    ends however it ends, so the lock file a killed sweep leaves behind is taken over."""
+    from filelock import FileLock, Timeout
+
+    lock = FileLock(str(out / LOCK_NAME), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise UserError(
+            f"{out} is in use by another sweep (it holds the lock {out / LOCK_NAME}); wait for it to finish, "
+            f"or use another --out"
+        ) from None
+    return lock
+
+
 def _versions() -> dict:
     import importlib.metadata as md
 
@@ -110,18 +215,29 @@ def _versions() -> dict:
 
 
 def run_sweep(
-    definition, out=None, *, chunk_size=None, scheduler=None, executor="local", overwrite=False, progress=True
+    definition,
+    out=None,
+    *,
+    chunk_size=None,
+    scheduler=None,
+    executor="local",
+    overwrite=False,
+    progress=True,
+    max_bytes=None,
 ) -> pd.DataFrame:
     """Run a sweep and return its results, one row per trajectory.
 
-    definition: a TOML path, a dict or a :class:`SweepDefinition` (see :func:`load_definition`).
-    out: result folder
+    definition: a TOML path, a dict, a manifest's ``definition`` or a :class:`SweepDefinition`
+    (see :func:`load_definition`; ``max_bytes`` bounds its size there). out: result folder
     (``None``: keep everything in memory). executor: ``local`` (in-process) or ``dask``
     (``scheduler`` an address of a running ``dask.distributed`` scheduler, or ``None`` to
-    start a ``LocalCluster``). A folder holding a different definition is refused unless
-    ``overwrite``.
+    start a ``LocalCluster``). A folder holding chunks of a different definition (by its
+    manifest or by the hash each chunk records), chunks with other rows than the definition
+    assigns them, or chunks of a pmlum_jax that recorded no hash, is refused unless
+    ``overwrite`` (its chunks are then deleted); a folder another sweep is writing to is
+    refused at once (:data:`LOCK_NAME`).
     """
-    d = load_definition(definition)
+    d = load_definition(definition, max_bytes=max_bytes)
     if chunk_size is not None:
         if int(chunk_size) < 1:
             raise UserError(f"'--chunk-size' must be >= 1, got {chunk_size}")
@@ -130,75 +246,117 @@ def run_sweep(
         raise UserError(f"'executor' must be local or dask, got {executor!r}")
     if scheduler is not None:
         executor = "dask"
+    if out is None:
+        return _run(d, None, executor, scheduler, overwrite, progress)
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"'--out' {out}: cannot create this folder ({e.strerror or e})") from None
+    lock = _lock(out)
+    try:
+        return _run(d, out, executor, scheduler, overwrite, progress)
+    finally:
+        lock.release()
+
+
+def _prepare_folder(d: SweepDefinition, out: Path, chunks, overwrite: bool):
+    """Refuse (or with ``overwrite`` empty) a folder holding results that are not ``d``'s."""
+    h = d.hash
+    manifest_path = out / "manifest.json"
+    why = None
+    if manifest_path.exists():
+        try:
+            old = json.loads(manifest_path.read_text())
+        except ValueError:
+            old = {}
+        if old.get("hash") != h:
+            why = f"results of a different sweep definition (hash {old.get('hash')} != {h})"
+        elif old.get("layout") != LAYOUT:
+            why = "results of chunks of an older layout (rows were cut into chunks differently)"
+    if why is None:
+        try:
+            if _check_chunks(out, d, chunks) is None:
+                why = "chunks written before chunk files recorded their sweep definition (an older pmlum_jax)"
+        except UserError as e:
+            if not overwrite:
+                raise UserError(f"{e}; use --overwrite or another --out") from None
+            why = str(e)
+    if why is not None:
+        if not overwrite:
+            raise UserError(f"{out} holds {why}; use --overwrite or another --out")
+        shutil.rmtree(out / "chunks", ignore_errors=True)
+
+
+def _run(d: SweepDefinition, out: Path | None, executor, scheduler, overwrite, progress) -> pd.DataFrame:
     rows = d.rows
     chunks = plan_chunks(d, rows)
     h = d.hash
     t_start = time.time()
     done: dict[int, pd.DataFrame] = {}
     if out is not None:
-        out = Path(out)
-        manifest_path = out / "manifest.json"
-        if manifest_path.exists():
-            old = json.loads(manifest_path.read_text())
-            if old.get("hash") != h or old.get("layout") != LAYOUT:
-                if not overwrite:
-                    why = (
-                        f"a different sweep definition (hash {old.get('hash')} != {h})"
-                        if old.get("hash") != h
-                        else "chunks of an older layout (rows were cut into chunks differently)"
-                    )
-                    raise UserError(f"{out} holds results of {why}; use --overwrite or another --out")
-                shutil.rmtree(out / "chunks", ignore_errors=True)
-        (out / "chunks").mkdir(parents=True, exist_ok=True)
-        manifest = dict(
-            definition=d.to_dict(),
-            hash=h,
-            versions=_versions(),
-            seed=d.seed,
-            rows=len(rows),
-            chunks=len(chunks),
-            chunk_size=d.run.chunk_size,
-            chunk_rows=chunk_rows(chunks),
-            layout=LAYOUT,
-            axes=list(d.axes),
-            devices=[str(x) for x in jax.devices()],
-            executor=executor,
-            status="running",
-            started=time.strftime("%Y-%m-%dT%H:%M:%S"),
-        )
-        _write_json(manifest, manifest_path)
-        pending = [i for i in range(len(chunks)) if not _chunk_path(out, i).exists()]
-    else:
-        pending = list(range(len(chunks)))
-    skipped = sum(len(chunks[i]) for i in range(len(chunks)) if i not in pending)
-    bar = _progress(len(rows), skipped, progress)
-
-    def finish(i, frame):
-        if out is not None:
-            _write_atomic(frame, _chunk_path(out, i))
-        else:
-            done[i] = frame
-        bar.update(len(frame))
-
+        _prepare_folder(d, out, chunks, overwrite)
+    client = cluster = None
+    if executor == "dask":
+        client, cluster = _dask_client(scheduler)
     try:
-        if executor == "local":
-            _run_local(d, rows, chunks, pending, finish)
-        else:
-            _run_dask(d, rows, chunks, pending, scheduler, finish)
-    except KeyboardInterrupt:  # finished chunks are on disk; the ones in flight are dropped
-        bar.close()
         if out is not None:
-            for tmp in (out / "chunks").glob(f".chunk_*.{os.getpid()}.tmp"):
-                tmp.unlink(missing_ok=True)
-            rows_done = sum(len(c) for i, c in enumerate(chunks) if _chunk_path(out, i).exists())
-            manifest.update(
-                status="interrupted",
-                rows_done=rows_done,
-                wall_s=round(time.time() - t_start, 3),
-                interrupted=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            (out / "chunks").mkdir(parents=True, exist_ok=True)
+            manifest = dict(
+                definition=d.to_dict(),
+                hash=h,
+                versions=_versions(),
+                seed=d.seed,
+                rows=len(rows),
+                chunks=len(chunks),
+                chunk_size=d.run.chunk_size,
+                chunk_rows=chunk_rows(chunks),
+                layout=LAYOUT,
+                axes=list(d.axes),
+                devices=[str(x) for x in jax.devices()],
+                executor=executor,
+                status="running",
+                started=time.strftime("%Y-%m-%dT%H:%M:%S"),
             )
             _write_json(manifest, out / "manifest.json")
-        raise
+            pending = [i for i in range(len(chunks)) if not _chunk_path(out, i).exists()]
+        else:
+            pending = list(range(len(chunks)))
+        skipped = sum(len(chunks[i]) for i in range(len(chunks)) if i not in pending)
+        bar = _progress(len(rows), skipped, progress)
+
+        def finish(i, frame):
+            if out is not None:
+                meta = {"hash": h, "chunk": i, "rows": len(frame), "layout": LAYOUT, "pmlum_jax": __version__}
+                _write_atomic(frame, _chunk_path(out, i), meta)
+            else:
+                done[i] = frame
+            bar.update(len(frame))
+
+        try:
+            if executor == "local":
+                _run_local(d, rows, chunks, pending, finish)
+            else:
+                _run_dask(client, d, rows, chunks, pending, finish)
+        except KeyboardInterrupt:  # finished chunks are on disk; the ones in flight are dropped
+            bar.close()
+            if out is not None:
+                for tmp in (out / "chunks").glob(f".chunk_*.{os.getpid()}.tmp"):
+                    tmp.unlink(missing_ok=True)
+                rows_done = sum(len(c) for i, c in enumerate(chunks) if _chunk_path(out, i).exists())
+                manifest.update(
+                    status="interrupted",
+                    rows_done=rows_done,
+                    wall_s=round(time.time() - t_start, 3),
+                    interrupted=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                )
+                _write_json(manifest, out / "manifest.json")
+            raise
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
     bar.close()
     if out is None:
         return pd.concat([done[i] for i in sorted(done)], ignore_index=True)
@@ -210,24 +368,46 @@ def run_sweep(
         rows_skipped=skipped,
     )
     _write_json(manifest, out / "manifest.json")
-    return load_results(out)[0]
+    return _load(out, manifest, d, chunks)[0]
 
 
-def _run_dask(d, rows, chunks, pending, scheduler, finish):
-    from dask.distributed import Client, LocalCluster, as_completed
+def _dask_client(scheduler):
+    """A ``dask.distributed`` client of ``scheduler`` (an address; ``None``: a new
+    ``LocalCluster``) and the cluster it started, or a one-line :class:`UserError` when no
+    scheduler answers there within :data:`DASK_CONNECT_TIMEOUT` (whatever answers instead)."""
+    import logging
 
-    cluster = None
+    from dask.distributed import Client, LocalCluster
+
     if scheduler is None:
         cluster = LocalCluster(
             n_workers=min(2, os.cpu_count() or 1), threads_per_worker=1, processes=True, dashboard_address=None
         )
-    with Client(scheduler if scheduler is not None else cluster) as client:
-        size = chunk_rows(chunks)
-        futures = {client.submit(run_chunk, d, rows.loc[chunks[i]], size, pure=False): i for i in pending}
-        for fut in as_completed(futures):
-            finish(futures[fut], fut.result())
-    if cluster is not None:
-        cluster.close()
+        return Client(cluster), cluster
+    quiet = [logging.getLogger(n) for n in ("distributed", "tornado", "asyncio")]
+    levels = [q.level for q in quiet]
+    for q in quiet:
+        q.setLevel(logging.CRITICAL + 1)  # a failed connect logs tracebacks of its own
+    try:
+        return Client(scheduler, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False), None
+    except Exception as e:  # OSError, TimeoutError, and whatever a foreign server's bytes raise
+        msg = " ".join(str(e).split())[:200] or "no reason given"
+        raise UserError(
+            f"--scheduler {scheduler}: could not connect to a Dask scheduler there "
+            f"({type(e).__name__}: {msg}; waited at most {DASK_CONNECT_TIMEOUT:g} s)"
+        ) from None
+    finally:
+        for q, level in zip(quiet, levels):
+            q.setLevel(level)
+
+
+def _run_dask(client, d, rows, chunks, pending, finish):
+    from dask.distributed import as_completed
+
+    size = chunk_rows(chunks)
+    futures = {client.submit(run_chunk, d, rows.loc[chunks[i]], size, pure=False): i for i in pending}
+    for fut in as_completed(futures):
+        finish(futures[fut], fut.result())
 
 
 def _progress(total, initial, enabled):
@@ -239,21 +419,59 @@ def _progress(total, initial, enabled):
 
 
 def load_results(path) -> tuple[pd.DataFrame, dict]:
-    """A result folder as one DataFrame (sorted by ``row``) and its manifest."""
+    """A result folder as one DataFrame (sorted by ``row``) and its manifest.
+
+    The rows are checked first: every chunk file must hold exactly the rows its manifest's
+    definition assigns to it and record that definition's hash, and no row id may appear twice
+    (a folder whose manifest holds no definition is checked for duplicates only). Chunks may be
+    missing (an unfinished sweep: ``pmlum report`` says so); anything else is refused with a
+    one-line :class:`~pmlum_jax.errors.UserError`.
+    """
     path = Path(path)
     manifest_path = path / "manifest.json"
     if not manifest_path.exists():
         raise UserError(f"{path} is not a sweep result folder (no manifest.json)")
-    manifest = json.loads(manifest_path.read_text())
-    files = sorted((path / "chunks").glob("chunk_*.parquet"))
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except ValueError as e:
+        raise UserError(f"{manifest_path} is not valid JSON ({e})") from None
+    d = chunks = None
+    if "definition" in manifest:
+        try:
+            d = load_definition(manifest["definition"])
+        except UserError as e:
+            raise UserError(f"{manifest_path}: its definition is not valid ({e})") from None
+        if manifest.get("hash") not in (None, d.hash):
+            raise UserError(f"{manifest_path}: hash {manifest.get('hash')} is not its definition's ({d.hash})")
+        chunks = plan_chunks(d, d.rows)
+    return _load(path, manifest, d, chunks)
+
+
+def _load(path: Path, manifest: dict, d, chunks) -> tuple[pd.DataFrame, dict]:
+    files = _chunk_files(path)
     if not files:
         raise UserError(f"{path} holds no finished chunks yet")
-    df = pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
+    frames = {i: pd.read_parquet(f) for i, f in files.items()}
+    if d is not None:
+        _check_chunks(path, d, chunks, ids_of=lambda f: frames[int(f.stem[6:])]["row"].to_numpy())
+    df = pd.concat([frames[i] for i in sorted(frames)], ignore_index=True)
+    if "row" in df:
+        dup = df["row"].duplicated(keep=False)
+        if dup.any():
+            raise UserError(
+                f"{path}: row ids are not unique ({len(df)} rows, {df['row'].nunique()} distinct ids; "
+                f"row {df['row'][dup].iloc[0]} appears {int((df['row'] == df['row'][dup].iloc[0]).sum())} times)"
+            )
     return df.sort_values("row", kind="stable").reset_index(drop=True), manifest
 
 
 def rerun_row(definition, row: int) -> dict:
-    """Re-run one row of a sweep alone; its metrics equal the sweep's row bit for bit."""
+    """Re-run one row of a sweep alone; its metrics equal the sweep's row bit for bit.
+
+    definition: the sweep's TOML path, or what its result folder's manifest holds
+    (``load_results(folder)[1]["definition"]``), or anything else :func:`load_definition`
+    takes. row: the row id (the ``row`` column).
+    """
     d = load_definition(definition)
     rows = d.rows
     if not 0 <= row < len(rows):
@@ -273,28 +491,50 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def dry_run(d: SweepDefinition) -> str:
-    """Row count, chunking and a time estimate measured on this machine.
+    """Row count, chunking and a time estimate measured on this machine, in seconds.
 
-    The estimate times one chunk of the sweep's shape for :data:`CALIBRATION_STEPS` steps:
-    its first call (compile and run) and its second (run only) give the compile time, paid
-    once per link count, and the throughput of the whole sweep.
+    The sweep's compiled shapes (one per link count: every chunk is padded to one size) are
+    timed here: each runs the first chunk of its rows at the sweep's padded size, twice, for
+    ``k`` steps, :data:`CALIBRATION_ROW_STEPS` row-steps (at least :data:`CALIBRATION_STEPS`,
+    at most the horizon), so that the call's fixed cost is small against its steps. The first
+    call compiles (or loads from the compilation cache) and runs, the second only runs; the
+    estimate is the compile time of each link count plus every chunk's steps at its measured
+    step time. The host work of a chunk (its scenario and table) is left out: the sweep
+    overlaps it with the next chunk's computation.
     """
     rows = d.rows
     chunks = plan_chunks(d, rows)
     n_steps = d.run.n_steps
-    short = d.with_run(t_final=CALIBRATION_STEPS * d.run.dt)
     size = chunk_rows(chunks)
-    times = []
-    for _ in range(2):
-        t = time.perf_counter()
-        run_chunk(short, rows.loc[chunks[0]], size)
-        times.append(time.perf_counter() - t)
-    rate = size * CALIBRATION_STEPS / times[1]
-    compile_s = max(times[0] - times[1], 0.0)
-    est = len(chunks) * size * n_steps / rate + compile_s * len(groups(d, rows))
+    k = min(n_steps, max(CALIBRATION_STEPS, CALIBRATION_ROW_STEPS // size))
+    by_links: dict[int, list[int]] = {}
+    for i, c in enumerate(chunks):
+        by_links.setdefault(_links(d, rows.loc[c[:1]]), []).append(i)
+    compile_s, est = [], 0.0
+    for group in by_links.values():
+        batch, B = rows_scenario(d, rows.loc[chunks[group[0]]])
+        pad = np.concatenate([np.arange(B), np.full(max(size, 2) - B, B - 1)])
+        batch = jax.tree.map(lambda x, pad=pad: x[pad], batch)
+        times = []
+        for _ in range(2):
+            t = time.perf_counter()
+            jax.block_until_ready(rollout_batch(batch, k))
+            times.append(time.perf_counter() - t)
+        compile_s.append(max(times[0] - times[1], 0.0))
+        est += compile_s[-1] + len(group) * times[1] * n_steps / k
+    rate = len(chunks) * size * n_steps / max(est - sum(compile_s), 1e-9)
     return (
         f"{d.source}: {len(rows)} rows ({', '.join(d.axes) or 'no axes'}), "
         f"{len(chunks)} chunks of {size} rows (<= {d.run.chunk_size}), {n_steps} steps of "
-        f"{d.run.dt} s each; estimated {est:.0f} s here (measured now: {rate:.2g} "
-        f"trajectory-steps/s over one chunk, compile {compile_s:.1f} s per link count)"
+        f"{d.run.dt} s each; estimated {est:.0f} s here (measured now over {k} steps: {rate:.2g} "
+        f"trajectory-steps/s, compile {' + '.join(f'{c:.1f}' for c in compile_s)} s for "
+        f"{len(by_links)} link count{'s' if len(by_links) > 1 else ''})"
     )
+
+
+def _links(d: SweepDefinition, rows: pd.DataFrame) -> int:
+    """The link count of a chunk's rows (one preset per chunk)."""
+    from ..model import PRESETS
+
+    preset = rows["preset"].iloc[0] if "preset" in rows else d.preset
+    return len(PRESETS[preset]) if preset is not None else len(d.arm["m"])
