@@ -1,742 +1,858 @@
-"""Gradient-based tuning of the stage-1 gains (and optionally eta1, eta2) with optax.
+"""Tuning of any continuous controller option on a sweep's conditions, judged by the real closed loop.
 
-The hybrid rollout of :mod:`pmlum_jax.simulation` has discrete events (S_a, S_b, the switch,
-cycle ends, the period rounded to steps) and is not usefully differentiable. The tuner
-therefore minimises a smooth surrogate, computed by a jitted, vmapped rollout over a batch
-of training conditions, and the result is judged with the real hybrid controller
-(:func:`compare`).
+What is tuned. Any option of :data:`pmlum_jax.params.CONTROL` that is a number (not a switch,
+not the success tolerances ``tol_q``, ``tol_v``, which define success rather than the
+controller): ``eta1``, ``e1``, ``approach_v``, ... and the gains, shared (``P``: one value for
+every active link) or per link (``P_1``, ``D_2``, as the sweep axes name them). Each is searched
+within an interval inside its declared range (:class:`Knob`: the declaration's bounds where
+both are finite, else ``[x0 / 4, 4 x0]`` around the starting value ``x0``; ``--range`` sets
+another), starting from the sweep's ``[base]`` (its profile, ``robust`` in the shipped Monte
+Carlo file). The search runs in a normalised space ``z`` in R^k: ``x = lo + (hi - lo)
+sigmoid(z)``, or the same on ``log x`` for a positive option without an upper bound, so every
+candidate lies inside the interval.
 
-Loss (mean over the training batch; every term is a pure function of the parameters):
+The conditions. The rows of a sweep definition (:func:`pmlum_jax.sweep.load_definition`):
+training, validation and held-out rows are drawn from the same axes with three seeds (the
+file's seed + 1, + 2, + 3), so the distribution is whatever the file sweeps.
 
-(a) stage-1 settling, ``J_1 = int_0^H1 t sum_{i<=m} (e_i^2 + w_v qd_i^2) dt`` with
-    ``e_i = q_i - q_id``: the active links under eq. 16 (PD through the controller's nominal
-    model, the m x m system of eq. 16 solved by collocated PFL) on the full n-link plant,
-    which may carry a model error and a constant disturbance torque. RK4 with a fixed step
-    count in ``lax.scan``; the integrals are extra ODE states. The weight ``t`` (ITSE)
-    penalises slow tails, i.e. a late S_a (eq. 21), without its non-differentiable
-    threshold; ``w_v`` asks for the links to be at rest as well, which S_a also needs. With
-    an exact model the loop is ``e'' + D e' + P e = 0``: scaling its speed by ``k``
-    (``P -> k^2 P``, ``D -> k D``) divides the angle part by ``k^2`` and leaves the velocity
-    part unchanged, so the velocity part shapes the damping ratio and the angle part pulls
-    towards faster gains.
-(b) effort, ``w_tau int_0^H1 sum tau^2 dt`` of the same stage-1 rollout (commanded active
-    torques). Without it (a) is minimised by unbounded gains; under the same scaling the
-    effort grows like ``k^3``, so (a) + (b) has a finite optimum. The default weight makes
-    (b) under 1 % of the loss at the paper's gains.
-(c) stage 2, ``w_pl [e_K^2 + (tau_v v_K)^2 + w_exit sum_k (past_k^2 + (tau_v away_k)^2)]
-    / (e_0^2 + (tau_v v_0)^2)``: from an ideal PVP start (active links at ``q_d`` and at
-    rest, the PL at a sampled state ``(q_0, v_0)`` inside S_b, eq. 45, with the margin) run
-    ``K`` steering cycles of the eq. 33 input, with ``T`` (eq. 41) and ``A`` (eq. 43)
-    recomputed at the start of every cycle from the measured PL state, on the same plant
-    (controller as in stage 2 of the real rollout, :func:`controllers.active_accel`, with
-    link-m feedback if enabled); ``e_K = wrap(q_K - q2d)`` and ``v_K`` are the PL state at
-    the end. ``tau_v`` (10 s) converts velocity to the angle it drifts in that time: the real
-    controller declares the PL done within tol_q, tol_v, but with no friction a residual
-    velocity carries it out of tol_q and the controller drops back to stage 1, so a PL that
-    is merely slow is not at rest. Exits from S_b end steering in the real controller
-    (Algorithm 2) but not here (see below), so the cycle ends ``k`` add ``past_k``, how far
-    the PL has passed q2d, and ``away_k``, its speed away from q2d (both ``relu``: zero
-    inside S_b, continuous). Normalised by the start so every sample counts alike. ``K = 8``
-    by default: with 3 cycles a small eta1 looks best (fast early progress) although its
-    period shrinks cycle by cycle and the real controller then fails. (c) is what drives
-    eta1, eta2; it reaches P, D only through link-m feedback and the held links under
-    model error or disturbance.
+The objective. The real hybrid closed loop (:func:`pmlum_jax.simulation.rollout_batch`, the
+file's dt and horizon), no stand-in. Each row scores (:func:`row_scores`, lower is better)::
 
-Smooth or straight-through treatment of the discrete events:
+    converged:      t_converged / t_final                              (in [0, 1])
+    not converged:  w_fail + grade   (grade: timeout 0, steering_failed 0.25,
+                                      not_switched 0.5, diverged 1)
+    plus            w_tau * max(0, max_abs_tau / tau_max - 1)
 
-* S_a is never tested: (a) integrates over a fixed horizon ``H1`` instead.
-* No rounding of ``T`` to steps: every cycle is integrated with a fixed number ``n_sub``
-  (even) of RK4 substeps of ``T / n_sub``, so the step is data and the final state is a
-  smooth function of ``T``; the jumps of ``u`` at ``T/2`` fall on a substep boundary and
-  every substep sees one smooth piece (its midpoint selects it, as in the real rollout).
-* The S_b test at each cycle start is a hard gate, treated as locally constant (its
-  derivative is zero, each branch is exact): a PL that has left S_b coasts for one more
-  period (A = 0) instead of going back to stage 1. ``T`` is capped at ``T_max``.
+so converge-and-hold comes first (a failure costs at least ``w_fail`` = 3, three times the
+slowest success), then ``t_converged``; torque above the user's bound ``tau_max`` [N m] costs
+in proportion (default bound: the starting point's p95 of ``max_abs_tau`` on the validation
+rows). The objective is the mean score over rows.
 
-Parameters are kept valid by construction: ``P, D = softplus(raw)`` (> 0) and
-``eta = sigmoid(raw)`` (in (0, 1)); ``raw`` is what Adam updates.
+The estimator. The score is piecewise constant or jumps across events (the switch, cycle
+starts, the hold), so the pathwise derivative of the rollout says nothing useful. The tuner
+minimises the Gaussian smoothing ``F_s(z) = E_eps f(z + s eps)``, whose gradient is
+``E[f(z + s eps) eps] / s``: antithetic evolution strategies with common random numbers
+(:func:`es_gradient`): each iteration draws ``R`` training rows and ``P`` directions and runs
+the ``2 P`` candidates ``z +- s eps_j`` on the same ``R`` rows, all in one ``rollout_batch``
+call of a fixed shape (one compile for the whole run), and Adam (optax) takes the step. The
+baselines run through the same driver (:func:`run_method`) at the same budget: CMA-ES (the
+``cma`` package, population ``2 P`` on the same rows) and random search (``2 P`` candidates
+uniform in the interval per iteration, the best by its score kept). Every ``check_every``
+iterations the current parameters (ES: the mean; CMA-ES: its mean; random: its best) are
+scored on the validation rows; the output is the best checked point. Held-out rows are
+never seen by a method (:func:`compare`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
-from functools import partial
+import os
+import pickle
+import time
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from . import controllers as C
-from .cases import disturbance_vector, paper_case
-from .draws import row_draws
-from .integrator import rk4_step
-from .model import Arm, coefficients, mass_bias_array, pvp_params, scale_arm, solve_spd
-from .simulation import (
-    STATUSES,
-    control_params,
-    make_scenario,
-    n_steps_for,
-    rollout_batch,
-)
-from .stats import outcome_summary
+from .errors import UserError
+from .params import BY_NAME, CONTROL
+from .simulation import STATUSES, rollout_batch
+
+EXCLUDED = ("tol_q", "tol_v")  # define success: tuning them would move the goal, not the controller
+TUNABLE = tuple(p.name for p in CONTROL if p.kind != "switch" and p.name not in EXCLUDED)
+GRADE = {"converged": 0.0, "timeout": 0.0, "steering_failed": 0.25, "not_switched": 0.5, "diverged": 1.0}
+METHODS = ("es", "cma", "random")
+LABELS = {"defaults": "defaults", "es": "ES (antithetic, Adam)", "cma": "CMA-ES", "random": "random search"}
+
+
+# --- what is tuned -------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
-class LossConfig:
-    """Static settings of the surrogate loss (hashable: part of the jit cache key).
+class Knob:
+    """One tuned coordinate: option ``param`` (all active links when a gain and ``link`` is
+    None, else link ``link``, 0-based), searched in ``[lo, hi]`` (on ``log x`` if ``log``)
+    from ``start``."""
 
-    horizon, dt: stage-1 horizon H1 and RK4 step [s]. w_v: velocity weight in (a) [s^2].
-    w_tau: effort weight (b) [1/(N^2 m^2 s)]. K, n_sub: steering cycles and RK4 substeps per
-    cycle in (c). w_pl: weight of (c); w_exit: weight of the S_b exits within (c). tau_v:
-    velocity time scale of (c) [s]. T_max: cap on the period [s].
-    """
+    name: str
+    param: str
+    link: int | None
+    lo: float
+    hi: float
+    log: bool
+    start: float
 
-    horizon: float = 20.0
-    dt: float = 0.02
-    w_v: float = 1.0
-    w_tau: float = 1.0
-    K: int = 8
-    n_sub: int = 32
-    w_pl: float = 10.0
-    w_exit: float = 1.0
-    tau_v: float = 10.0
-    T_max: float = 20.0
+    @property
+    def unit(self) -> str:
+        return BY_NAME[self.param].unit
 
-    def __post_init__(self):
-        if self.n_sub < 2 or self.n_sub % 2:
-            raise ValueError(f"'n_sub' must be even and >= 2, got {self.n_sub}")
-        if self.K < 1:
-            raise ValueError(f"'K' must be >= 1, got {self.K}")
-        for name in ("horizon", "dt", "tau_v", "T_max"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"'{name}' must be > 0, got {getattr(self, name)}")
-        for name in ("w_v", "w_tau", "w_pl", "w_exit"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"'{name}' must be >= 0, got {getattr(self, name)}")
+    def x(self, z):
+        """Value of the normalised coordinate ``z`` (any real, any shape), inside ``(lo, hi)``."""
+        u = 1 / (1 + np.exp(-np.asarray(z, float)))
+        if self.log:
+            return np.exp(math.log(self.lo) + (math.log(self.hi) - math.log(self.lo)) * u)
+        return self.lo + (self.hi - self.lo) * u
 
-
-class Problem(NamedTuple):
-    """What the controller knows: nominal arm, target angles, base :class:`ControlParams`
-    (its P, D, eta1, eta2 are replaced by the tuned ones)."""
-
-    arm: Arm
-    q_d: jnp.ndarray
-    cp: C.ControlParams
-
-
-class Conditions(NamedTuple):
-    """A batch of training conditions (leading axis B on every leaf).
-
-    q0, qd0: stage-1 initial state (B, n). plant: the true arm (B, n) per field. dist:
-    constant disturbance torque (B, n). pl_q, pl_v: PL start of the stage-2 term, in S_b (B,).
-    """
-
-    q0: jnp.ndarray
-    qd0: jnp.ndarray
-    plant: Arm
-    dist: jnp.ndarray
-    pl_q: jnp.ndarray
-    pl_v: jnp.ndarray
-
-
-# --- parametrisation -------------------------------------------------------------------
-
-
-def softplus_inv(y):
-    """Inverse of ``softplus`` for ``y > 0``."""
-    y = np.asarray(y, float)
-    return y + np.log(-np.expm1(-y))
-
-
-def logit(p):
-    p = np.asarray(p, float)
-    return np.log(p) - np.log1p(-p)
-
-
-def init_raw(P, D, m: int, *, shared: bool, eta=None):
-    """Raw parameters from gains (and ``eta = (eta1, eta2)`` if it is tuned)."""
-    k = 1 if shared else m
-    P = np.broadcast_to(np.asarray(P, float).ravel()[:k] if shared else P, (k,))
-    D = np.broadcast_to(np.asarray(D, float).ravel()[:k] if shared else D, (k,))
-    raw = {"P": jnp.asarray(softplus_inv(P)), "D": jnp.asarray(softplus_inv(D))}
-    if eta is not None:
-        raw["eta"] = jnp.asarray(logit(eta))
-    return raw
-
-
-def constrain(raw: dict, m: int) -> dict:
-    """``P, D = softplus(raw)`` broadcast to (m,); ``eta1, eta2 = sigmoid(raw)`` if present."""
-    out = {
-        "P": jnp.broadcast_to(jax.nn.softplus(raw["P"]), (m,)),
-        "D": jnp.broadcast_to(jax.nn.softplus(raw["D"]), (m,)),
-    }
-    if "eta" in raw:
-        eta = jax.nn.sigmoid(raw["eta"])
-        out["eta1"], out["eta2"] = eta[0], eta[1]
-    return out
-
-
-def _with_params(cp: C.ControlParams, params: dict) -> C.ControlParams:
-    return cp._replace(**{k: v for k, v in params.items() if k in cp._fields})
-
-
-# --- the two differentiable rollouts -----------------------------------------------------
-
-
-def _field(t, x, c_ctrl, c_plant, dist, cp, st, q_d, t_mid, w_v, stage1):
-    """Closed loop with running costs: ``(qd, qdd, t |e|^2_w, |tau|^2)``.
-
-    Active accelerations by eq. 16 (stage 1) or :func:`controllers.active_accel` (steering),
-    realised with the controller's model ``c_ctrl``; the plant ``c_plant`` gets the torques
-    plus the disturbance.
-    """
-    q, qd = x[0], x[1]
-    v = C.stage1_accel(cp, q, qd, q_d) if stage1 else C.active_accel(cp, st, t, q, qd, q_d, t_mid)
-    tau_a, _ = C.pfl(*mass_bias_array(c_ctrl, q, qd), v)  # eq. 16 / eq. 22; tau_p = 0
-    tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
-    M, H = mass_bias_array(c_plant, q, qd)
-    qdd = solve_spd(M, tau + dist - H)
-    e = q[:-1] - q_d[:-1]
-    return qd, qdd, t * (jnp.sum(e**2) + w_v * jnp.sum(qd[:-1] ** 2)), jnp.sum(tau**2)
-
-
-def stage1_cost(cfg: LossConfig, prob: Problem, cp, q0, qd0, plant, dist):
-    """``(J_1, effort)`` of eq. 16 over ``[0, H1]`` (RK4, fixed step count)."""
-    n_steps = n_steps_for(cfg.horizon, cfg.dt)
-    dt = jnp.asarray(cfg.horizon / n_steps)
-    c_ctrl, c_plant = coefficients(prob.arm), coefficients(plant)
-    zero = jnp.zeros_like(dt)
-
-    def body(x, k):
-        t = k * dt
-        return rk4_step(_field, t, x, dt, c_ctrl, c_plant, dist, cp, None, prob.q_d, None, cfg.w_v, True), None
-
-    x, _ = jax.lax.scan(jax.checkpoint(body), (q0, qd0, zero, zero), jnp.arange(n_steps))
-    return x[2], x[3]
-
-
-def stage2_cost(cfg: LossConfig, prob: Problem, cp, plant, dist, pl_q, pl_v):
-    """Normalised PL error after K cycles from an ideal PVP start (eqs. 33, 41, 43), plus the
-    squared S_b exits at the cycle ends (see the module docstring)."""
-    q_d = prob.q_d
-    q2d = q_d[-1]
-    N = pvp_params(prob.arm).N  # the controller's model, as in the real controller
-    c_ctrl, c_plant = coefficients(prob.arm), coefficients(plant)
-    n = q_d.shape[0]
-    q0 = q_d.at[-1].set(pl_q)
-    qd0 = jnp.zeros(n).at[-1].set(pl_v)
-
-    toward = jnp.sign(C.wrap(q2d - pl_q))  # the direction S_b asks the PL to move in (eq. 45)
-
-    def cycle(carry, _):
-        q, qd, T_prev, exits = carry
-        q20, v0 = C.wrap(q[-1]), qd[-1]
-        valid = C.s_b(q20, v0, q2d)  # Algorithm 2: another cycle only while S_b holds
-        # safe substitutes keep both branches finite, so the gate's zero derivative stays 0
-        q20s, v0s = jnp.where(valid, q20, pl_q), jnp.where(valid, v0, pl_v)
-        T = jnp.minimum(C.steering_period(cp, q20s, v0s, q2d), cfg.T_max)
-        A = C.steering_amplitude(cp, N, T, q20s, v0s)
-        T = jnp.where(valid, T, T_prev)
-        A = jnp.where(valid, A, 0.0)
-        st = C.SteerState(
-            jnp.asarray(C.STEER), jnp.zeros(()), T, A, jnp.asarray(1), jnp.asarray(0), v0s, jnp.zeros(()), jnp.ones(())
-        )
-        h = T / cfg.n_sub
-
-        def sub(x, k):
-            t = k * h
-            return rk4_step(_field, t, x, h, c_ctrl, c_plant, dist, cp, st, q_d, t + h / 2, cfg.w_v, False), None
-
-        x, _ = jax.lax.scan(jax.checkpoint(sub), (q, qd, jnp.zeros(()), jnp.zeros(())), jnp.arange(cfg.n_sub))
-        # past the target or moving away: the real controller would leave S_b and stop steering
-        past = jax.nn.relu(toward * C.wrap(x[0][-1] - q2d))
-        away = jax.nn.relu(-toward * x[1][-1])
-        return (x[0], x[1], T, exits + past**2 + (cfg.tau_v * away) ** 2), None
-
-    T0 = jnp.minimum(C.steering_period(cp, pl_q, pl_v, q2d), cfg.T_max)
-    (q, qd, _, exits), _ = jax.lax.scan(cycle, (q0, qd0, T0, jnp.zeros(())), None, length=cfg.K)
-    err = C.wrap(q[-1] - q2d) ** 2 + (cfg.tau_v * qd[-1]) ** 2
-    err0 = C.wrap(pl_q - q2d) ** 2 + (cfg.tau_v * pl_v) ** 2
-    return (err + cfg.w_exit * exits) / err0
-
-
-def loss_terms(raw: dict, cfg: LossConfig, prob: Problem, cond: Conditions) -> dict:
-    """Batch means of the three terms (a) ``itse``, (b) ``effort``, (c) ``pl`` and ``total``."""
-    m = prob.q_d.shape[0] - 1
-    cp = _with_params(prob.cp, constrain(raw, m))
-
-    def one(q0, qd0, plant, dist, pl_q, pl_v):
-        j1, eff = stage1_cost(cfg, prob, cp, q0, qd0, plant, dist)
-        return j1, eff, stage2_cost(cfg, prob, cp, plant, dist, pl_q, pl_v)
-
-    j1, eff, j2 = jax.vmap(one)(*cond)
-    terms = dict(itse=jnp.mean(j1), effort=jnp.mean(eff), pl=jnp.mean(j2))
-    terms["total"] = terms["itse"] + cfg.w_tau * terms["effort"] + cfg.w_pl * terms["pl"]
-    return terms
-
-
-def loss(raw: dict, cfg: LossConfig, prob: Problem, cond: Conditions):
-    """The scalar training loss ``J_1 + w_tau effort + w_pl J_pl`` (batch mean)."""
-    return loss_terms(raw, cfg, prob, cond)["total"]
-
-
-@partial(jax.jit, static_argnames=("cfg",))
-def loss_and_grad(raw, cfg: LossConfig, prob: Problem, cond: Conditions):
-    """``((total, terms), d total / d raw)``, jitted."""
-
-    def f(r):
-        t = loss_terms(r, cfg, prob, cond)
-        return t["total"], t
-
-    return jax.value_and_grad(f, has_aux=True)(raw)
-
-
-# --- training conditions ------------------------------------------------------------------
+    def z(self, x):
+        """Inverse of :meth:`x` for ``lo < x < hi``."""
+        x = np.asarray(x, float)
+        u = (np.log(x) - math.log(self.lo)) / (math.log(self.hi) - math.log(self.lo)) if self.log else None
+        u = (x - self.lo) / (self.hi - self.lo) if u is None else u
+        return np.log(u) - np.log1p(-u)
 
 
 @dataclasses.dataclass(frozen=True)
-class Sampling:
-    """How training and held-out conditions are drawn around a paper case.
+class Space:
+    """The tuned coordinates; ``z`` rows of shape (k,) map to parameter rows by :meth:`x`."""
 
-    q0_std: std of the initial angles around the case's q0 [rad] (every joint). pl_vel:
-    PL initial velocity added uniformly in [-pl_vel, pl_vel] [rad/s]. dist_max: disturbance
-    level uniform in [0, dist_max] on ``dist_joints`` (None: the case's level, 0 for A and B).
-    model_error: every plant parameter (m, L, l, J of every link) scaled by ``1 + e`` with
-    ``e`` uniform in [-model_error, model_error] per condition: the meaning of a sweep's
-    ``model_error`` axis; the controller keeps the nominal model.
-    pl_speed: |v0| range of the stage-2 PL starts [rad/s]; pl_frac: range of the fraction of
-    the edge-to-target distance the PL start lies from q2d (capped at 1 - sb_margin).
+    knobs: tuple
+
+    @property
+    def names(self) -> list[str]:
+        return [k.name for k in self.knobs]
+
+    @property
+    def z0(self) -> np.ndarray:
+        return np.array([float(k.z(k.start)) for k in self.knobs])
+
+    def x(self, Z) -> np.ndarray:
+        Z = np.atleast_2d(Z)
+        return np.stack([k.x(Z[:, j]) for j, k in enumerate(self.knobs)], axis=1)
+
+    def values(self, z) -> dict:
+        """``{name: value}`` of one point ``z``."""
+        return {k.name: float(v) for k, v in zip(self.knobs, self.x(z)[0])}
+
+
+def _knob_target(name: str, m: int):
+    """``(param, link)`` of a tuned name: ``eta1``, ``P`` (shared) or ``P_2`` (link 2)."""
+    if name in BY_NAME:
+        return name, None
+    if name[:2] in ("P_", "D_") and name[2:].isdigit() and 1 <= int(name[2:]) <= m:
+        return name[0], int(name[2:]) - 1
+    return None, None
+
+
+def make_space(d, names, ranges=None, pool=None) -> Space:
+    """The :class:`Space` of ``names`` on sweep definition ``d`` (refusals: :class:`UserError`).
+
+    ``ranges``: ``{name: (lo, hi)}``, each inside the declared range. ``pool``: a
+    :class:`Pool` of ``d`` whose first rows give the starting values (median over rows and,
+    for a shared gain, links).
     """
+    ranges = dict(ranges or {})
+    names = list(names)
+    if not names:
+        raise UserError("'--tune' needs at least one option to tune")
+    if len(set(names)) != len(names):
+        raise UserError(f"'--tune' names an option twice: {', '.join(names)}")
+    for name in ranges:
+        if name not in names:
+            raise UserError(f"'--range' {name}: not among the tuned options ({', '.join(names)})")
+    pool = pool if pool is not None else Pool.draw(d, 1, d.seed)
+    m = int(np.asarray(pool.batch.q0).shape[1]) - 1
+    knobs = []
+    for name in names:
+        param, link = _knob_target(name, m)
+        if param is None or BY_NAME[param].kind == "switch" or param in EXCLUDED:
+            why = (
+                "a switch (true/false), not a continuous option"
+                if param is not None and BY_NAME[param].kind == "switch"
+                else "a success tolerance: it defines success, not the controller"
+                if param in EXCLUDED
+                else "not a controller option"
+            )
+            raise UserError(f"'--tune' {name}: {why}; tunable: {', '.join(TUNABLE)}, P_i, D_i (i = 1..{m})")
+        axes = [a for a in d.axes if a == name or a == param or (a[:2] == param + "_" and link is None)]
+        if axes:
+            raise UserError(f"'--tune' {name}: {d.source} sweeps it as an axis ({', '.join(axes)}); remove the axis")
+        p = BY_NAME[param]
+        col = np.asarray(getattr(pool.batch.ctrl, param), float)
+        start = float(np.median(col if link is None else col[:, link]))
+        if name in ranges:
+            lo, hi = (float(v) for v in ranges[name])
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise UserError(f"'--range' {name}={lo:g}:{hi:g}: needs finite lo < hi")
+            if (p.lo is not None and lo < p.lo) or (p.hi is not None and hi > p.hi):
+                raise UserError(f"'--range' {name}={lo:g}:{hi:g} is outside the declared range: {name} {p.accepted()}")
+        elif p.lo is not None and p.hi is not None:
+            lo, hi = float(p.lo), float(p.hi)
+        elif math.isfinite(start) and start > 0:
+            lo, hi = start / 4, start * 4
+        else:
+            raise UserError(f"'--tune' {name}: starts at {start:g}; give its interval with --range {name}=LO:HI")
+        log = p.hi is None and lo > 0
+        if not lo < start < hi:
+            raise UserError(f"'--tune' {name}: the start {start:g} lies outside its interval [{lo:g}, {hi:g}]")
+        knobs.append(Knob(name, param, link, lo, hi, log, start))
+    return Space(tuple(knobs))
 
-    q0_std: float = 0.1
-    pl_vel: float = 0.01
-    dist_max: float | None = None
-    dist_joints: str = "all"
-    model_error: float = 0.02
-    pl_speed: tuple = (0.01, 0.1)
-    pl_frac: tuple = (0.1, 1.0)
+
+def parse_range(text: str):
+    """``'eta1=0.3:0.9'`` -> ``('eta1', (0.3, 0.9))``."""
+    try:
+        name, rest = text.split("=", 1)
+        lo, hi = rest.split(":")
+        return name.strip(), (float(lo), float(hi))
+    except ValueError:
+        raise UserError(f"'--range' takes NAME=LO:HI, e.g. eta1=0.3:0.9, got {text!r}") from None
 
 
-def draw_conditions(case: dict, n: int, seed: int, stream: int, s: Sampling, sb_margin: float) -> Conditions:
-    """``n`` conditions drawn around a :func:`paper_case` dict.
-
-    Condition ``i`` comes from :func:`pmlum_jax.draws.row_draws` with the key
-    ``fold_in(PRNGKey(seed), stream)`` (stream 0: training, 1: held out), so it is replayable.
-    """
-    arm, q_d = case["arm"], np.asarray(case["q_d"])
-    q0c, qd0c = np.asarray(case["q0"]), np.asarray(case["qd0"])
-    nj = len(q0c)
-    if s.model_error < 0 or s.model_error >= 1:
-        raise ValueError(f"'model_error' must be in [0, 1), got {s.model_error}")
-    level = float(np.max(np.abs(case["dist"]))) if s.dist_max is None else float(s.dist_max)
-    lo, hi = s.pl_frac[0], min(s.pl_frac[1], 1 - sb_margin)
-    if not 0 < lo < hi:
-        raise ValueError(f"'pl_frac' range ({lo}, {hi}) is empty with sb_margin={sb_margin}")
-    uniform = [(-s.pl_vel, s.pl_vel), (-s.model_error, s.model_error), (0.0, level), (lo, hi), s.pl_speed]
-    specs = [("normal", -np.inf, np.inf, 0.0, s.q0_std)] * nj + [("uniform", a, b, 0.0, 1.0) for a, b in uniform]
-    x = row_draws(jax.random.fold_in(jax.random.PRNGKey(seed), stream), np.arange(n), specs)
-    q0 = q0c + x[:, :nj]
-    qd0 = np.tile(qd0c, (n, 1))
-    qd0[:, -1] += x[:, nj]
-    e = (1 + x[:, nj + 1])[:, None]
-    plant = scale_arm(Arm(*(np.tile(np.asarray(a), (n, 1)) for a in arm)), e, e, e, e)
-    dist = x[:, nj + 2 : nj + 3] * disturbance_vector(nj, 1.0, s.dist_joints)
-    # PL starts inside S_b (eq. 45) with the margin: between q2d and the entry edge, moving to q2d
-    q2d = float(C.wrap(q_d[-1]))
-    edge = np.pi / 2 if q2d >= 0 else -np.pi / 2
-    frac = x[:, nj + 3] * (1 - 1e-9)
-    pl_q = q2d + frac * (edge - q2d)
-    pl_v = np.sign(q2d - pl_q) * x[:, nj + 4]
-    if not np.all(np.asarray(C.s_b(jnp.asarray(pl_q), jnp.asarray(pl_v), q2d, sb_margin))):
-        raise ValueError("sampled PL starts are not all in S_b; check 'pl_speed' and 'pl_frac'")
-    f = jnp.asarray
-    return Conditions(f(q0), f(qd0), Arm(*(f(a) for a in plant)), f(dist), f(pl_q), f(pl_v))
+# --- the conditions ------------------------------------------------------------------------
 
 
-# --- training -------------------------------------------------------------------------------
+def reseeded(d, seed: int, n_rows: int):
+    """Definition ``d`` with seed ``seed`` and enough draws per grid point for ``n_rows`` rows."""
+    n_grid = max(1, len(d.rows) // d.run.samples)
+    samples = -(-int(n_rows) // n_grid)
+    return dataclasses.replace(d, seed=int(seed), run=dataclasses.replace(d.run, samples=samples), _bases={})
+
+
+def random_axes(d) -> list[str]:
+    return [k for k, a in d.axes.items() if a.kind != "grid"]
 
 
 @dataclasses.dataclass
-class TuneResult:
-    """Tuned parameters, loss history and what is needed to evaluate them.
+class Pool:
+    """Rows of a sweep and their stacked scenario (NumPy leaves, one row per trajectory)."""
 
-    params: ``P``, ``D`` (lists, one per active link) and, if tuned, ``eta1``, ``eta2``.
-    history: total loss per iteration (before each update), terms: the three terms per
-    iteration, path: the parameters per iteration (before each update), initial: the
-    parameters tuning started from. final_loss, final_terms: the loss and its terms at
-    ``params`` (after the last update: what ``tuned.toml`` holds), evaluated once more.
-    """
+    definition: object
+    rows: pd.DataFrame
+    batch: object
 
-    params: dict
-    initial: dict
-    history: np.ndarray
-    terms: dict
-    path: dict
-    preset: str
-    case: str
-    shared: bool
-    tune_eta: bool
-    seed: int
-    cfg: LossConfig
-    sampling: Sampling
-    options: dict
-    comparison: object = None  # a pandas DataFrame once :func:`compare` ran
-    final_loss: float = math.nan
-    final_terms: dict | None = None
+    @classmethod
+    def draw(cls, d, n_rows: int, seed: int) -> Pool:
+        """The first ``n_rows`` rows of ``d`` drawn with ``seed`` (all of them if ``n_rows`` is 0)."""
+        from .sweep.rows import rows_scenario
 
-    def toml(self) -> str:
-        """The ``[base]`` table that ``pmlum simulate --params`` reads."""
+        dd = reseeded(d, seed, n_rows) if n_rows else d
+        rows = dd.rows.iloc[: n_rows or None].reset_index(drop=True)
+        if "preset" in rows and rows["preset"].nunique() > 1:
+            raise UserError(f"{d.source}: tuning needs one link count; the preset axis mixes them")
+        batch, _ = rows_scenario(dd, rows)
+        return cls(dd, rows, jax.tree.map(np.asarray, batch))
 
-        def num(x):
-            return repr(float(x))
+    def __len__(self) -> int:
+        return len(self.rows)
 
-        def vec(v):
-            return num(v[0]) if self.shared else "[" + ", ".join(num(x) for x in v) + "]"
 
-        lines = [
-            f"# pmlum tune --preset {self.preset} --case {self.case} (seed {self.seed}); "
-            f"tuned with sb_margin = {self.options['sb_margin']}, link_m_feedback = "
-            f"{str(self.options['link_m_feedback']).lower()} (not set here)",
-            "[base]",
-            f"P = {vec(self.params['P'])}",
-            f"D = {vec(self.params['D'])}",
-        ]
-        if self.tune_eta:
-            lines += [f"eta1 = {num(self.params['eta1'])}", f"eta2 = {num(self.params['eta2'])}"]
-        return "\n".join(lines) + "\n"
+# --- the objective -------------------------------------------------------------------------
 
-    def write_toml(self, path):
-        Path(path).write_text(self.toml())
 
-    def plot_loss(self, path):
-        """``loss.png``: total loss and weighted terms (log scale), and the parameters, per iteration."""
-        from .plots import plt
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Per-row score settings (see the module docstring): horizon ``t_final`` [s], torque
+    bound ``tau_max`` [N m] and its weight ``w_tau``, the cost ``w_fail`` of a failure."""
 
-        fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.4), gridspec_kw=dict(width_ratios=[3, 2]))
-        # iteration k: the parameters before update k; the last point (k = iters) is the
-        # parameters after the final update, those written to tuned.toml, and their loss
-        last = math.isfinite(self.final_loss) and self.final_terms is not None
-        hist = np.append(self.history, self.final_loss) if last else np.asarray(self.history)
-        terms = {k: np.append(v, self.final_terms[k]) if last else np.asarray(v) for k, v in self.terms.items()}
-        it = np.arange(len(hist))
-        for k, v in self.path.items():
-            v = np.asarray(v)
-            if last:
-                v = np.concatenate([v, np.asarray(self.params[k], float).reshape((1,) + v.shape[1:])])
-            cols = [v] if v.ndim == 1 else ([v[:, 0]] if self.shared else list(v.T))
-            for i, y in enumerate(cols):
-                (line,) = bx.plot(
-                    it, y, ls="--" if k.startswith("eta") else "-", label=k if len(cols) == 1 else f"{k}{i + 1}"
-                )
-                if last:
-                    bx.plot(it[-1], y[-1], "o", color=line.get_color(), ms=5)
-        bx.set_xlabel("Adam iteration")
-        bx.set_ylabel("parameter value")
-        bx.set_title("parameters")
-        bx.grid(True, alpha=0.3)
-        if last:
-            bx.plot([], [], "ko", ms=5, label="tuned.toml")
-        bx.legend(fontsize=8)
-        ax.semilogy(it, hist, "k", lw=2, label="total")
-        ax.semilogy(it, terms["itse"], label="(a) stage-1 ITSE")
-        ax.semilogy(it, self.cfg.w_tau * terms["effort"], label="(b) w_tau * effort")
-        ax.semilogy(it, self.cfg.w_pl * terms["pl"], label="(c) w_pl * PL error after K cycles")
-        if last:
-            ax.semilogy(it[-1], hist[-1], "ko", ms=6, label=f"tuned.toml: {hist[-1]:.4g}")
-        ax.set_xlabel("Adam iteration (last point: after the final update)")
-        ax.set_ylabel("training loss (batch mean)")
-        ax.set_title(
-            f"pmlum tune {self.preset} case {self.case}: "
-            f"{'shared' if self.shared else 'per-joint'} gains"
-            f"{' + eta' if self.tune_eta else ''}, batch {self.options['batch']}"
+    t_final: float
+    tau_max: float | None
+    w_tau: float = 1.0
+    w_fail: float = 3.0
+
+
+def row_scores(met: dict, obj: Objective) -> np.ndarray:
+    """The score of every row of ``met`` (metrics of :func:`rollout_batch`); lower is better."""
+    status = np.asarray(met["status"])
+    ok = status == 0
+    grade = np.array([GRADE[s] for s in STATUSES])[status]
+    t = np.where(ok, np.asarray(met["t_converged"], float) / obj.t_final, obj.w_fail + grade)
+    tau = np.asarray(met["max_abs_tau"], float)
+    return t + obj.w_tau * np.maximum(0.0, tau / obj.tau_max - 1.0)
+
+
+# --- running candidates --------------------------------------------------------------------
+
+
+class Evaluator:
+    """Runs (row, parameter) pairs through :func:`rollout_batch` in calls of one fixed shape
+    (``batch`` rows, the last call padded), so one compile serves a whole study."""
+
+    def __init__(self, space: Space, batch: int, n_steps: int):
+        self.space, self.batch, self.n_steps = space, int(batch), int(n_steps)
+        self.rollouts = 0  # rows run, padding excluded
+        self.seconds = 0.0
+
+    def scenario(self, pool: Pool, idx, X=None):
+        """The stacked scenario of rows ``idx`` of ``pool`` with parameters ``X`` (len(idx), k)
+        written into their controller leaves (``None``: the rows' own values)."""
+        scn = jax.tree.map(lambda a: a[idx], pool.batch)
+        if X is None:
+            return scn
+        ctrl = scn.ctrl._asdict()
+        for j, k in enumerate(self.space.knobs):
+            a = np.array(ctrl[k.param], float)
+            if a.ndim == 2 and k.link is None:
+                a[:] = X[:, j, None]
+            elif a.ndim == 2:
+                a[:, k.link] = X[:, j]
+            else:
+                a = np.asarray(X[:, j], float)
+            ctrl[k.param] = a.astype(np.asarray(ctrl[k.param]).dtype)
+        return scn._replace(ctrl=type(scn.ctrl)(**ctrl))
+
+    def run(self, pool: Pool, idx, X=None) -> dict:
+        """Metrics (NumPy) of rows ``idx`` with parameters ``X`` (rows of parameter values)."""
+        idx = np.asarray(idx)
+        out = []
+        t0 = time.perf_counter()
+        for s in range(0, len(idx), self.batch):
+            part = idx[s : s + self.batch]
+            n = len(part)
+            pad = np.concatenate([np.arange(n), np.full(self.batch - n, n - 1)])
+            Xp = None if X is None else np.asarray(X)[s : s + self.batch][pad]
+            met = rollout_batch(self.scenario(pool, part[pad], Xp), self.n_steps)
+            out.append({k: np.asarray(a)[:n] for k, a in met.items()})
+            self.rollouts += n
+        self.seconds += time.perf_counter() - t0
+        return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+
+    def candidates(self, pool: Pool, idx, Z, obj: Objective) -> np.ndarray:
+        """Mean score of each candidate ``Z[c]`` (normalised points) over the same rows ``idx``
+        (common random numbers); one batch when ``len(Z) * len(idx) == batch``."""
+        Z = np.atleast_2d(Z)
+        X = np.repeat(self.space.x(Z), len(idx), axis=0)
+        met = self.run(pool, np.tile(idx, len(Z)), X)
+        return row_scores(met, obj).reshape(len(Z), len(idx)).mean(axis=1)
+
+
+# --- the estimator and the methods ---------------------------------------------------------
+
+
+def es_gradient(f_plus, f_minus, eps, sigma: float) -> np.ndarray:
+    """Antithetic estimate of the gradient of ``F_s(z) = E f(z + s eps)``:
+    ``sum_j (f(z + s eps_j) - f(z - s eps_j)) eps_j / (2 s P)``; ``eps`` (P, k)."""
+    return ((np.asarray(f_plus) - np.asarray(f_minus))[:, None] * eps).sum(0) / (2 * sigma * len(eps))
+
+
+class ES:
+    """Antithetic ES on the smoothed objective, Adam (optax) on the normalised parameters."""
+
+    name = "es"
+
+    def __init__(self, z0, pairs: int, sigma: float, lr: float):
+        import optax
+
+        self.z, self.pairs, self.sigma, self.lr = np.asarray(z0, float), int(pairs), float(sigma), float(lr)
+        self.opt = optax.adam(self.lr)
+        self.state = jax.tree.map(np.asarray, self.opt.init(self.z))
+
+    def ask(self, rng):
+        self.eps = rng.standard_normal((self.pairs, self.z.size))
+        return np.concatenate([self.z + self.sigma * self.eps, self.z - self.sigma * self.eps])
+
+    def tell(self, F):
+        import optax
+
+        g = es_gradient(F[: self.pairs], F[self.pairs :], self.eps, self.sigma)
+        upd, state = self.opt.update(g, self.state, self.z)
+        self.z = np.asarray(optax.apply_updates(self.z, upd))
+        self.state = jax.tree.map(np.asarray, state)
+        return float(np.mean(F))  # the smoothed objective at the mean, estimated on this minibatch
+
+    def center(self):
+        return self.z
+
+    def __getstate__(self):  # a checkpoint: the optimiser is rebuilt from lr
+        return {k: v for k, v in self.__dict__.items() if k != "opt"}
+
+    def __setstate__(self, s):
+        import optax
+
+        self.__dict__.update(s)
+        self.opt = optax.adam(self.lr)
+
+
+class CMA:
+    """CMA-ES (the ``cma`` package) in the normalised space, population ``2 P``."""
+
+    name = "cma"
+
+    def __init__(self, z0, popsize: int, sigma0: float, seed: int):
+        import cma
+
+        self.es = cma.CMAEvolutionStrategy(
+            list(np.asarray(z0, float)), sigma0, {"popsize": popsize, "seed": seed + 1, "verbose": -9}
         )
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
 
-    def write(self, out):
-        """Write ``tuned.toml``, ``loss.png`` and, if compared, ``comparison.csv``/``.md``."""
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        self.write_toml(out / "tuned.toml")
-        self.plot_loss(out / "loss.png")
-        written = ["tuned.toml", "loss.png"]
-        if self.comparison is not None:
-            self.comparison.to_csv(out / "comparison.csv", index=False)
-            (out / "comparison.md").write_text(comparison_markdown(self) + "\n")
-            written += ["comparison.csv", "comparison.md"]
-        return [out / w for w in written]
+    def ask(self, rng):
+        self.X = self.es.ask()
+        return np.asarray(self.X)
+
+    def tell(self, F):
+        self.es.tell(self.X, [float(v) for v in F])
+        return float(np.mean(F))
+
+    def center(self):
+        return np.asarray(self.es.mean, float)
 
 
-def setup(preset="AAP1", case="A", *, sb_margin=0.3, link_m_feedback=True, eta=(0.5, 0.5)):
-    """The paper case dict and the :class:`Problem` of the controller's nominal model."""
-    c = paper_case(preset, case)
-    m = len(c["q0"]) - 1
-    cp = control_params(
-        m, P=c["P"], D=c["D"], eta1=eta[0], eta2=eta[1], sb_margin=sb_margin, link_m_feedback=link_m_feedback
-    )
-    return c, Problem(c["arm"], jnp.asarray(c["q_d"]), cp)
+class Random:
+    """Random search: candidates uniform in each interval (log-uniform on a log coordinate),
+    the best by its score on its iteration's rows kept."""
+
+    name = "random"
+
+    def __init__(self, z0, n: int):
+        self.n, self.best, self.best_f = int(n), np.asarray(z0, float), math.inf
+
+    def ask(self, rng):
+        u = rng.uniform(1e-6, 1 - 1e-6, (self.n, self.best.size))
+        return np.log(u) - np.log1p(-u)
+
+    def tell(self, F):
+        return float(np.min(F))  # the best candidate kept is updated by run_method
+
+    def center(self):
+        return self.best
 
 
-def tune(
-    preset="AAP1",
-    case="A",
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Sizes of a tuning run: ``iters`` iterations, ``rows`` training rows per iteration
+    (drawn in turn from ``train_rows``), ``pairs`` perturbation pairs (``2 pairs`` candidates
+    per iteration; batch ``2 pairs rows``), ES step ``sigma`` and Adam ``lr`` in the
+    normalised space, a validation check of ``check_rows`` rows every ``check_every``
+    iterations, ``seed``."""
+
+    iters: int = 100
+    train_rows: int = 1000
+    rows: int = 64
+    pairs: int = 4
+    sigma: float = 0.3
+    lr: float = 0.1
+    check_every: int = 10
+    check_rows: int = 512
+    seed: int = 0
+
+    @property
+    def batch(self) -> int:
+        return 2 * self.pairs * self.rows
+
+    def check(self):
+        for name in ("iters", "train_rows", "rows", "pairs", "check_every", "check_rows"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise UserError(f"'--{name.replace('_', '-')}' must be an integer >= 1, got {v}")
+        for name in ("sigma", "lr"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise UserError(f"'--{name}' must be a finite number > 0, got {v:g}")
+        if self.seed < 0:
+            raise UserError(f"'--seed' must be >= 0, got {self.seed}")
+
+
+def make_method(name: str, space: Space, s: Settings):
+    if name == "es":
+        return ES(space.z0, s.pairs, s.sigma, s.lr)
+    if name == "cma":
+        return CMA(space.z0, 2 * s.pairs, s.sigma, s.seed)
+    if name == "random":
+        return Random(space.z0, 2 * s.pairs)
+    raise UserError(f"'--method' must be one of {', '.join(METHODS + ('all',))}, got {name!r}")
+
+
+@dataclasses.dataclass
+class Trace:
+    """What a run did: per iteration its objective (``objective``) and normalised point
+    (``path``, the parameters then); the validation checks ``(iteration, objective, z)``;
+    the best checked point; rollouts used and wall time."""
+
+    method: str
+    objective: list = dataclasses.field(default_factory=list)
+    path: list = dataclasses.field(default_factory=list)
+    checks: list = dataclasses.field(default_factory=list)
+    best_z: np.ndarray | None = None
+    best_f: float = math.inf
+    rollouts: int = 0
+    seconds: float = 0.0
+    done: bool = False
+    tau_max: float | None = None
+
+    @property
+    def iterations(self) -> int:
+        return len(self.objective)
+
+
+def _rows_of(it: int, n_rows: int, pool_size: int, seed: int) -> np.ndarray:
+    """Training rows of iteration ``it``: consecutive slices of a fresh permutation per epoch."""
+    pos = it * n_rows + np.arange(n_rows)
+    epochs = pos // pool_size
+    perms = {e: np.random.default_rng([seed, 7, int(e)]).permutation(pool_size) for e in np.unique(epochs)}
+    return np.array([perms[e][p] for e, p in zip(epochs, pos % pool_size)])
+
+
+def run_method(
+    name: str,
+    space: Space,
+    train: Pool,
+    valid: Pool,
+    ev: Evaluator,
+    obj: Objective,
+    s: Settings,
     *,
-    iters=150,
-    batch=16,
-    seed=0,
-    shared=True,
-    tune_eta=False,
-    lr=0.5,
-    lr_eta=0.05,
-    cfg: LossConfig | None = None,
-    sampling: Sampling | None = None,
-    sb_margin=0.3,
-    link_m_feedback=True,
-    eta=(0.5, 0.5),
-    init=None,
-    progress=True,
-) -> TuneResult:
-    """Adam on the raw parameters from the paper's gains (or ``init = (P, D)``).
+    checkpoint: Path | None = None,
+    progress: bool = True,
+    on_interrupt=None,
+) -> Trace:
+    """Run method ``name`` (``es``, ``cma`` or ``random``) for ``s.iters`` iterations.
 
-    Training conditions: ``batch`` draws of :func:`draw_conditions` from ``seed``. ``lr`` is
-    the step size on the raw gains, ``lr_eta`` on the raw eta (smaller: term (c) is rugged,
-    its S_b gates flip, and a large step in eta jumps across them).
+    ``obj.tau_max`` None: the torque bound is the start's p95 of ``max_abs_tau`` on the
+    validation rows, measured by the first check. A ``checkpoint``
+    file is written after every iteration and resumed from when it exists (same run).
+    ``on_interrupt(trace)`` is called on Ctrl-C before it propagates.
     """
-    import optax
-    from tqdm import tqdm
+    from tqdm.auto import tqdm
 
-    cfg = cfg or LossConfig()
-    sampling = sampling or Sampling()
-    if iters < 1 or batch < 1:
-        raise ValueError(f"'iters' and 'batch' must be >= 1, got {iters}, {batch}")
-    c, prob = setup(preset, case, sb_margin=sb_margin, link_m_feedback=link_m_feedback, eta=eta)
-    m = len(c["q0"]) - 1
-    cond = draw_conditions(c, batch, seed, 0, sampling, sb_margin)
-    P0, D0 = (c["P"], c["D"]) if init is None else init
-    raw = init_raw(P0, D0, m, shared=shared, eta=eta if tune_eta else None)
-    initial = _to_python(constrain(raw, m))
-    opt = optax.multi_transform(
-        {"gain": optax.adam(lr), "eta": optax.adam(lr_eta)}, {k: "eta" if k == "eta" else "gain" for k in raw}
+    method, trace = make_method(name, space, s), Trace(name)
+    if checkpoint is not None and Path(checkpoint).exists():
+        with open(checkpoint, "rb") as f:
+            method, trace = pickle.load(f)
+
+    def check(z, it):
+        nonlocal obj
+        met = ev.run(valid, np.arange(len(valid)), np.repeat(space.x(z), len(valid), axis=0))
+        if obj.tau_max is None:
+            obj = dataclasses.replace(obj, tau_max=float(np.quantile(met["max_abs_tau"], 0.95)))
+        trace.tau_max = obj.tau_max
+        f = float(row_scores(met, obj).mean())
+        trace.checks.append((it, f, np.array(z)))
+        if f < trace.best_f:
+            trace.best_f, trace.best_z = f, np.array(z)
+
+    if trace.tau_max is not None:
+        obj = dataclasses.replace(obj, tau_max=trace.tau_max)
+    rollouts0, t0 = ev.rollouts - trace.rollouts, time.perf_counter() - trace.seconds
+
+    def save():
+        trace.rollouts, trace.seconds = ev.rollouts - rollouts0, time.perf_counter() - t0
+        if checkpoint is not None:
+            tmp = Path(checkpoint).with_name(f".{Path(checkpoint).name}.{os.getpid()}.tmp")
+            with open(tmp, "wb") as f:
+                pickle.dump((method, trace), f)
+            os.replace(tmp, checkpoint)
+
+    bar = tqdm(
+        total=s.iters, initial=trace.iterations, desc=f"tune {name}", unit="it", disable=not progress, leave=False
     )
-    state = opt.init(raw)
+    try:
+        if not trace.checks:
+            check(method.center(), 0)
+            save()
+        while trace.iterations < s.iters:
+            it = trace.iterations
+            rng = np.random.default_rng([s.seed, METHODS.index(name), it])
+            Z = method.ask(rng)
+            F = ev.candidates(train, _rows_of(it, s.rows, len(train), s.seed), Z, obj)
+            if name == "random" and F.min() < method.best_f:
+                method.best_f, method.best = float(F.min()), np.array(Z[int(np.argmin(F))])
+            trace.path.append(np.array(method.center()))
+            trace.objective.append(method.tell(F))
+            if (it + 1) % s.check_every == 0 or it + 1 == s.iters:
+                check(method.center(), it + 1)
+            save()
+            bar.update(1)
+            bar.set_postfix(objective=f"{trace.objective[-1]:.4f}", best=f"{trace.best_f:.4f}")
+    except KeyboardInterrupt:
+        bar.close()
+        save()
+        if on_interrupt is not None:
+            on_interrupt(trace)
+        raise
+    bar.close()
+    trace.done = True
+    save()
+    return trace
 
-    @jax.jit
-    def update(raw, state, g):
-        upd, state = opt.update(g, state, raw)
-        return optax.apply_updates(raw, upd), state
 
-    def step(raw, state):  # two jitted calls: loss_and_grad's compile is shared with other callers
-        (val, terms), g = loss_and_grad(raw, cfg, prob, cond)
-        return *update(raw, state, g), val, terms
+# --- judging on held-out rows --------------------------------------------------------------
 
-    hist, terms_hist = [], {k: [] for k in ("itse", "effort", "pl")}
-    path = {k: [] for k in initial}
-    bar = tqdm(range(iters), desc=f"tune {preset} {case}", disable=not progress, leave=False)
-    for _ in bar:  # optimiser iterations (time is scanned inside the step)
-        for k, v in constrain(raw, m).items():
-            path[k].append(np.asarray(v))
-        raw, state, val, terms = step(raw, state)
-        hist.append(float(val))
-        for k in terms_hist:
-            terms_hist[k].append(float(terms[k]))
-        bar.set_postfix(loss=f"{hist[-1]:.4g}")
-    (final_val, final_terms), _ = loss_and_grad(raw, cfg, prob, cond)  # the loss of what is returned
-    hist_all = hist + [float(final_val)]
-    if not np.all(np.isfinite(hist_all)):
-        raise ValueError("tuning diverged (non-finite loss); try a smaller --lr")
-    return TuneResult(
-        params=_to_python(constrain(raw, m)),
-        initial=initial,
-        history=np.asarray(hist),
-        terms={k: np.asarray(v) for k, v in terms_hist.items()},
-        path={k: np.asarray(v) for k, v in path.items()},
-        preset=c["meta"]["preset"],
-        case=c["meta"]["case"],
-        shared=shared,
-        tune_eta=tune_eta,
-        seed=seed,
-        cfg=cfg,
-        sampling=sampling,
-        options=dict(
-            sb_margin=sb_margin,
-            link_m_feedback=link_m_feedback,
-            eta=tuple(eta),
-            batch=batch,
-            iters=iters,
-            lr=lr,
-            lr_eta=lr_eta,
-        ),
-        final_loss=float(final_val),
-        final_terms={k: float(final_terms[k]) for k in terms_hist},
+
+def summary(met: dict, ref: dict | None = None) -> dict:
+    """Held-out success (Wilson 95 % interval), t_converged median and p95 (converged rows),
+    p95 of max_abs_tau, statuses; against ``ref`` (the defaults on the same rows): exact
+    McNemar on success and Wilcoxon signed-rank on t_converged of the rows both converge."""
+    from scipy.stats import binomtest, wilcoxon
+
+    from .stats import wilson_interval
+
+    st = np.asarray(met["status"])
+    ok = st == 0
+    n, k = len(ok), int(ok.sum())
+    lo, hi = wilson_interval(k, n)
+    tc = np.asarray(met["t_converged"], float)
+    out = dict(
+        n=n,
+        converged=k,
+        success=k / n,
+        ci_lo=lo,
+        ci_hi=hi,
+        t_conv_median=float(np.median(tc[ok])) if k else math.nan,
+        t_conv_p95=float(np.quantile(tc[ok], 0.95)) if k else math.nan,
+        tau_p95=float(np.quantile(np.asarray(met["max_abs_tau"], float), 0.95)),
+        statuses=", ".join(f"{s} {int((st == i).sum())}" for i, s in enumerate(STATUSES) if (st == i).any()),
     )
-
-
-def _to_python(p: dict) -> dict:
-    return {k: ([float(x) for x in np.asarray(v)] if np.ndim(v) else float(v)) for k, v in p.items()}
-
-
-# --- comparison with the real hybrid controller -------------------------------------------
-
-
-def _scenarios(c: dict, cond: Conditions, P, D, eta, opts, dt):
-    """Batched real-controller :class:`Scenario` of the conditions (PL starts not used).
-
-    One scenario is built (and validated) by :func:`make_scenario`; its leaves are broadcast
-    to the batch and the per-condition inputs (q0, qd0, plant, disturbance) put in.
-    """
-    B = cond.q0.shape[0]
-    one = make_scenario(
-        c["arm"],
-        np.asarray(c["q0"]),
-        c["q_d"],
-        arm_plant=c["arm"],
-        P=P,
-        D=D,
-        eta1=eta[0],
-        eta2=eta[1],
-        sb_margin=opts["sb_margin"],
-        link_m_feedback=opts["link_m_feedback"],
-        dt=dt,
-    )
-    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), one)
-    return batch._replace(q0=cond.q0, qd0=cond.qd0, arm=cond.plant, dist=cond.dist)
-
-
-def evaluate(c, cond, settings, opts, t_final, dt) -> list[dict]:
-    """Metrics of the real hybrid rollout for each ``(P, D, eta)`` in ``settings``, one batch."""
-    per = [_scenarios(c, cond, P, D, eta, opts, dt) for P, D, eta in settings]
-    batch = jax.tree.map(lambda *x: jnp.concatenate(x), *per)
-    met = jax.tree.map(np.asarray, rollout_batch(batch, n_steps_for(t_final, dt)))
-    B = cond.q0.shape[0]
-    return [jax.tree.map(lambda x, i=i: x[i * B : (i + 1) * B], met) for i in range(len(settings))]
-
-
-def summarise(met: dict) -> dict:
-    """Success rate and the metrics of the comparison table for one setting
-    (:func:`pmlum_jax.stats.outcome_summary` of the rollout's metrics)."""
-    df = pd.DataFrame({k: np.asarray(met[k]) for k in ("t1", "t_converged", "final_endpoint_error", "max_abs_tau")})
-    df["status"] = np.asarray(STATUSES)[np.asarray(met["status"])]
-    o = outcome_summary(df)
-    counts = {s: o[f"status_{s}"] for s in STATUSES}
-    lo, hi = o["success_95ci"]
-    return dict(
-        n=o["n"],
-        success_rate=o["success_rate"],
-        success_95ci=f"[{lo:.2f}, {hi:.2f}]",
-        t_converged_median=o["t_converged_p50"],
-        t_converged_p95=o["t_converged_p95"],
-        t1_median=o["t1_median"],
-        t1_reached=o["t1_reached"],
-        endpoint_error_median=o["final_endpoint_error_p50"],
-        max_abs_tau=o["max_abs_tau"],
-        statuses=", ".join(f"{k} {v}" for k, v in counts.items() if v),
-    )
-
-
-def paired_vs(ok, ok_ref) -> dict:
-    """Paired comparison on the same conditions: successes only this setting has, only the
-    reference has, and the exact two-sided McNemar p-value (binomial test on the discordant pairs)."""
-    from scipy.stats import binomtest
-
-    gain, loss_ = int(np.sum(ok & ~ok_ref)), int(np.sum(~ok & ok_ref))
-    p = binomtest(gain, gain + loss_, 0.5).pvalue if gain + loss_ else 1.0
-    return dict(only_this=gain, only_paper=loss_, mcnemar_p=float(p))
-
-
-def grid_search(c, cond, opts, *, n=4, t_final=300.0, dt=0.01, P_range=(0.5, 8.0), D_range=(0.7, 3.5)):
-    """Best shared (P, D) on a log-spaced ``n x n`` grid around the paper's gains.
-
-    Evaluated with the real hybrid rollout on the training conditions; best by success rate,
-    then lowest median t_converged; if nothing converges, lowest median stage-1 t1 (among
-    the points where most rows reach S_a at all).
-    Returns ``(P, D, table)``.
-    """
-    Ps = float(np.ravel(c["P"])[0]) * np.geomspace(*P_range, n)
-    Ds = float(np.ravel(c["D"])[0]) * np.geomspace(*D_range, n)
-    grid = [(P, D) for P in Ps for D in Ds]
-    mets = evaluate(c, cond, [(P, D, opts["eta"]) for P, D in grid], opts, t_final, dt)
-    rows = [dict(P=P, D=D, **summarise(mt)) for (P, D), mt in zip(grid, mets)]
-    converging = any(r["success_rate"] > 0 for r in rows)
-
-    def key(r):  # the most converged rows, then the fastest; if none converge: S_a reached, then t1
-        if converging:
-            return (-r["success_rate"], np.nan_to_num(r["t_converged_median"], nan=np.inf))
-        return (-r["t1_reached"], np.nan_to_num(r["t1_median"], nan=np.inf), r["endpoint_error_median"])
-
-    best = min(rows, key=key)
-    return best["P"], best["D"], rows
-
-
-def compare(res: TuneResult, *, n_eval=64, t_final=300.0, dt=0.01, grid_n=4, eval_seed=None):
-    """Paper gains vs best grid point vs tuned gains on held-out conditions (real rollout).
-
-    Held-out conditions are drawn with the same :class:`Sampling` from a fresh seed
-    (``[eval_seed or seed, 1]``); the grid is searched on the training conditions. Stores
-    the table (a DataFrame) in ``res.comparison`` and returns it.
-    """
-    import pandas as pd
-
-    c, _ = setup(res.preset, res.case)
-    opts = res.options
-    m = len(c["q0"]) - 1
-    train = draw_conditions(c, opts["batch"], res.seed, 0, res.sampling, opts["sb_margin"])
-    seed_eval = res.seed if eval_seed is None else eval_seed
-    held = draw_conditions(c, n_eval, seed_eval, 1, res.sampling, opts["sb_margin"])
-    Pg, Dg, grid_rows = grid_search(c, train, opts, n=grid_n, t_final=t_final, dt=dt)
-    eta_t = (res.params["eta1"], res.params["eta2"]) if res.tune_eta else opts["eta"]
-    settings = [
-        ("paper", np.full(m, c["P"]), np.full(m, c["D"]), opts["eta"]),
-        (f"grid best ({grid_n}x{grid_n})", np.full(m, Pg), np.full(m, Dg), opts["eta"]),
-        ("tuned", np.asarray(res.params["P"]), np.asarray(res.params["D"]), eta_t),
-    ]
-    mets = evaluate(c, held, [s[1:] for s in settings], opts, t_final, dt)
-    ok_paper = mets[0]["status"] == 0
-    rows = []
-    for (name, P, D, eta), mt in zip(settings, mets):
-        ok = mt["status"] == 0
-        rows.append(
-            dict(
-                gains=name,
-                P=" ".join(f"{x:.3g}" for x in P),
-                D=" ".join(f"{x:.3g}" for x in D),
-                eta1=float(eta[0]),
-                eta2=float(eta[1]),
-                **summarise(mt),
-                **paired_vs(ok, ok_paper),
-            )
+    if ref is not None:
+        ok0 = np.asarray(ref["status"]) == 0
+        gain, loss = int(np.sum(ok & ~ok0)), int(np.sum(~ok & ok0))
+        both = ok & ok0
+        t0 = np.asarray(ref["t_converged"], float)
+        diff = tc[both] - t0[both]
+        out.update(
+            only_this=gain,
+            only_defaults=loss,
+            mcnemar_p=float(binomtest(gain, gain + loss, 0.5).pvalue) if gain + loss else 1.0,
+            both=int(both.sum()),
+            t_ratio=float(np.median(tc[both]) / np.median(t0[both])) if both.any() else math.nan,
+            wilcoxon_p=float(wilcoxon(diff).pvalue) if np.any(diff != 0) else 1.0,
         )
-    df = pd.DataFrame(rows)
-    df.attrs.update(n_eval=n_eval, t_final=t_final, dt=dt, grid=grid_rows, eval_seed=seed_eval)
-    res.comparison = df
+    return out
+
+
+def compare(ev: Evaluator, held: Pool, settings: dict) -> tuple[pd.DataFrame, dict]:
+    """Each setting (``{label: z or None}``, None: the rows' own parameters, i.e. the
+    defaults, which must come first) on every held-out row; returns the table and the metrics."""
+    mets, rows = {}, []
+    ref = None
+    for label, z in settings.items():
+        X = None if z is None else np.repeat(ev.space.x(z), len(held), axis=0)
+        mets[label] = met = ev.run(held, np.arange(len(held)), X)
+        rows.append(dict(setting=label, **summary(met, ref)))
+        ref = met if ref is None else ref
+    return pd.DataFrame(rows), mets
+
+
+# --- output --------------------------------------------------------------------------------
+
+
+def base_values(space: Space, z, pool: Pool) -> dict:
+    """The ``[base]`` entries of point ``z``: scalars, and every link's gain where one is tuned."""
+    out = {}
+    vals = space.values(z)
+    for k in space.knobs:
+        v = vals[k.name]
+        if k.link is None:
+            out[k.param] = v
+        else:
+            col = np.asarray(getattr(pool.batch.ctrl, k.param), float)
+            cur = out.get(k.param) or [float(np.median(col[:, i])) for i in range(col.shape[1])]
+            cur[k.link] = v
+            out[k.param] = cur
+    return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return repr(float(v)) if math.isfinite(float(v)) else ("inf" if v > 0 else "-inf")
+
+
+def tuned_toml(values: dict, profile: str, info: dict) -> str:
+    """A parameter file: ``[tuning]`` (what produced it) and ``[base]`` (the profile and the
+    tuned values), read by ``pmlum simulate --params``, ``pmlum sweep --params`` and usable
+    as a sweep's ``[base]``."""
+    lines = ["# Written by pmlum tune; use with --params, or copy [base] into a sweep file.", "", "[tuning]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in info.items() if v is not None]
+    lines += ["", "[base]", f'profile = "{profile}"']
+    lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def fingerprint(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def history_frame(space: Space, trace: Trace) -> pd.DataFrame:
+    """One row per iteration: objective and the parameters then (values, not z)."""
+    X = space.x(np.array(trace.path)) if trace.path else np.zeros((0, len(space.knobs)))
+    df = pd.DataFrame(X, columns=space.names)
+    df.insert(0, "objective", trace.objective)
+    df.insert(0, "iteration", np.arange(len(df)))
+    df.insert(0, "method", trace.method)
     return df
 
 
-def comparison_markdown(res: TuneResult) -> str:
-    """The comparison table with a caption stating the conditions and options."""
-    df = res.comparison
-    a, s, o = df.attrs, res.sampling, res.options
-    g = math.isqrt(len(a["grid"]))
-    dist = "the case's level" if s.dist_max is None else f"U(0, {s.dist_max}) N m"
-    cap = (
-        f"**{res.preset} case {res.case}: stage-1 gains on {a['n_eval']} held-out conditions "
-        f"(seed [{a['eval_seed']}, 1])**, each row simulated with the real hybrid controller "
-        f"(`rollout_batch`, dt = {a['dt']} s, {a['t_final']} s) with sb_margin = {o['sb_margin']} "
-        f"and link_m_feedback = {o['link_m_feedback']}, e1 = e2 = 1e-4, tol 1e-3. Conditions: "
-        f"q0 = paper q0 + N(0, {s.q0_std}^2) rad, PL velocity + U(-{s.pl_vel}, {s.pl_vel}) rad/s, "
-        f"disturbance {dist} on {s.dist_joints} joints, every plant parameter scaled by 1 + "
-        f"U(-{s.model_error}, {s.model_error}) (one draw per condition). t_converged median / p95 are "
-        f"over the converged rows only; "
-        f"t1 median over the rows that reached S_a (fraction in t1_reached); max_abs_tau is the "
-        f"largest over all rows; only_this / only_paper count the held-out conditions that this "
-        f"setting / the paper's gains bring to convergence and the other does not (mcnemar_p: exact "
-        f"two-sided McNemar test on them). Grid: {g}x{g} shared (P, D), chosen on the "
-        f"{o['batch']} training conditions."
+def checks_frame(space: Space, trace: Trace) -> pd.DataFrame:
+    rows = [dict(method=trace.method, iteration=it, validation=f, **space.values(z)) for it, f, z in trace.checks]
+    return pd.DataFrame(rows)
+
+
+def plot_progress(space: Space, traces: list, path, title=""):
+    """Objective per iteration (training minibatch, and validation checks) and the
+    parameters' paths, one panel per tuned option with its unit."""
+    from matplotlib.ticker import MaxNLocator
+
+    from .plots import plt
+
+    k = len(space.knobs)
+    cols = min(4, k)
+    rows_p = -(-k // cols)
+    fig = plt.figure(figsize=(4.0 * max(cols, 2), 3.4 + 2.6 * rows_p), layout="constrained")
+    gs = fig.add_gridspec(1 + rows_p, max(cols, 2), height_ratios=[1.3] + [1] * rows_p)
+    ax = fig.add_subplot(gs[0, :])
+    for i, tr in enumerate(traces):
+        c = f"C{i}"
+        label = f"{LABELS[tr.method]}: training minibatch"
+        ax.plot(np.arange(1, tr.iterations + 1), tr.objective, color=c, lw=0.8, alpha=0.6, label=label)
+        if tr.checks:
+            it, f, _ = zip(*tr.checks)
+            ax.plot(it, f, "o-", color=c, lw=1.8, ms=4, label=f"{LABELS[tr.method]}: validation rows")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("objective (mean row score, lower is better)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    if title:
+        ax.set_title(title, fontsize=10)
+    for j, kn in enumerate(space.knobs):
+        bx = fig.add_subplot(gs[1 + j // cols, j % cols])
+        for i, tr in enumerate(traces):
+            if tr.path:
+                bx.plot(np.arange(tr.iterations), space.x(np.array(tr.path))[:, j], color=f"C{i}", lw=1.2)
+            if tr.best_z is not None:
+                bx.plot(tr.iterations, space.x(tr.best_z)[0, j], "o", color=f"C{i}", ms=5)
+        bx.axhline(kn.start, color="0.5", ls=":", lw=1)
+        if kn.log:
+            bx.set_yscale("log")
+        bx.set_ylabel(f"{kn.name} [{kn.unit}]" if kn.unit else f"{kn.name} [-]")
+        bx.set_xlabel("iteration")
+        bx.xaxis.set_major_locator(MaxNLocator(integer=True))
+        bx.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- one call: what pmlum tune runs --------------------------------------------------------
+
+
+def tune(
+    definition,
+    names,
+    *,
+    ranges=None,
+    methods=("es",),
+    settings: Settings | None = None,
+    held_out_rows: int = 1024,
+    tau_max: float | None = None,
+    w_tau: float = 1.0,
+    w_fail: float = 3.0,
+    out=None,
+    progress: bool = True,
+    command: str = "",
+) -> dict:
+    """Tune ``names`` on sweep ``definition`` with ``methods`` and compare on held-out rows.
+
+    Returns ``dict(space, traces, table, metrics, values, paths)``. With ``out``: writes
+    ``tuned.toml`` (the first method's result), ``tuned_<method>.toml`` for each,
+    ``comparison.csv``/``.md``, ``history.csv``, ``checks.csv``, ``progress.png`` and a
+    checkpoint per method (a second call with the same arguments resumes from it). Ctrl-C
+    writes the best parameters so far to ``tuned.toml``, marked interrupted, and re-raises.
+    """
+    from .sweep import load_definition
+
+    s = settings or Settings()
+    s.check()
+    d = load_definition(definition)
+    if not random_axes(d):
+        raise UserError(f"{d.source}: has no random axes (uniform or normal): no rows to hold out")
+    if tau_max is not None and not (math.isfinite(tau_max) and tau_max > 0):
+        raise UserError(f"'--tau-max' must be a finite torque > 0 N m, got {tau_max:g}")
+    if not (math.isfinite(w_tau) and w_tau >= 0) or not (math.isfinite(w_fail) and w_fail >= 1):
+        raise UserError(f"'--w-tau' must be >= 0 and '--w-fail' >= 1, got {w_tau:g}, {w_fail:g}")
+    if int(held_out_rows) < 1:
+        raise UserError(f"'--held-out-rows' must be an integer >= 1, got {held_out_rows}")
+    for m in methods:
+        if m not in METHODS:
+            raise UserError(f"'--method' must be one of {', '.join(METHODS + ('all',))}, got {m!r}")
+    train = Pool.draw(d, s.train_rows, d.seed + 1)
+    space = make_space(d, names, ranges, train)
+    valid = Pool.draw(d, s.check_rows, d.seed + 2)
+    held = Pool.draw(d, held_out_rows, d.seed + 3)
+    profile = d.base.get("profile", "paper")
+    ev = Evaluator(space, s.batch, d.run.n_steps)
+    key = dict(
+        definition=d.hash,
+        knobs=[dataclasses.asdict(k) for k in space.knobs],
+        settings=dataclasses.asdict(s),
+        held_out_rows=held_out_rows,
+        tau_max=tau_max,
+        w_tau=w_tau,
+        w_fail=w_fail,
     )
-    return cap + "\n\n" + df.to_markdown(index=False, floatfmt=".4g")
+    fp = fingerprint(key)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        stamp = out / "run.json"
+        if stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") != fp:
+            raise UserError(f"{out} holds another tuning run (other file or settings); use another --out")
+        stamp.write_text(json.dumps(dict(fingerprint=fp, command=command, **key), indent=2, default=str) + "\n")
+
+    def info(method, trace, status):
+        return dict(
+            sweep=str(d.source),
+            name=d.name,
+            profile=profile,
+            method=method,
+            status=status,
+            iterations=trace.iterations,
+            rollouts=trace.rollouts,
+            tau_max=trace.tau_max,
+            validation_objective=trace.best_f if math.isfinite(trace.best_f) else None,
+            command=command or None,
+        )
+
+    def write_toml(method, trace, status, path):
+        z = trace.best_z if trace.best_z is not None else space.z0
+        path.write_text(tuned_toml(base_values(space, z, train), profile, info(method, trace, status)))
+
+    traces = []
+    for m in methods:
+        ckpt = None if out is None else out / f"checkpoint_{m}.pkl"
+
+        def stop(trace, m=m):
+            if out is not None:
+                write_toml(m, trace, "interrupted", out / "tuned.toml")
+
+        bound = tau_max if tau_max is not None or not traces else traces[0].tau_max
+        obj = Objective(d.run.t_final, bound, w_tau, w_fail)
+        tr = run_method(m, space, train, valid, ev, obj, s, checkpoint=ckpt, progress=progress, on_interrupt=stop)
+        traces.append(tr)
+    settings_z = {"defaults": None} | {tr.method: tr.best_z for tr in traces}
+    table, mets = compare(ev, held, settings_z)
+    table.insert(1, "rollouts", [0] + [tr.rollouts for tr in traces])
+    table.insert(2, "wall_s", [math.nan] + [tr.seconds for tr in traces])
+    values = {tr.method: base_values(space, tr.best_z, train) for tr in traces}
+    paths = {}
+    if out is not None:
+        for i, tr in enumerate(traces):
+            write_toml(tr.method, tr, "complete", out / f"tuned_{tr.method}.toml")
+            if i == 0:
+                write_toml(tr.method, tr, "complete", out / "tuned.toml")
+        table.to_csv(out / "comparison.csv", index=False)
+        (out / "comparison.md").write_text(table.to_markdown(index=False, floatfmt=".4g") + "\n")
+        pd.concat([history_frame(space, tr) for tr in traces]).to_csv(out / "history.csv", index=False)
+        pd.concat([checks_frame(space, tr) for tr in traces]).to_csv(out / "checks.csv", index=False)
+        plot_progress(space, traces, out / "progress.png", title=f"pmlum tune {d.name}")
+        paths = {p.name: p for p in out.iterdir() if not p.name.startswith(("checkpoint", "."))}
+    return dict(
+        space=space,
+        traces=traces,
+        table=table,
+        metrics=mets,
+        values=values,
+        paths=paths,
+        definition=d,
+        pools=dict(train=train, valid=valid, held=held),
+        evaluator=ev,
+    )

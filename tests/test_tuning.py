@@ -1,134 +1,225 @@
-"""Gain tuning: exact gradients of the surrogate loss, Adam lowers it, outputs load and run."""
+"""Tuning: the ES estimator against finite differences of the smoothed objective, a tuned run
+beating a bad start on held-out rows, the command line's refusals, interrupt and resume, and
+tuned.toml read back by ``simulate --params`` and ``sweep --params``.
+
+Every rollout here has one shape (16 rows, 100 s at dt = 0.05 s), so the file compiles once.
+"""
+
+import json
 
 import numpy as np
 import pytest
-from jax.flatten_util import ravel_pytree
+from scipy.stats import norm
 
-import pmlum_jax as pj
 from pmlum_jax import tuning as T
 from pmlum_jax.cli import main
-from pmlum_jax.sweep import read_params
+from pmlum_jax.sweep import load_definition, read_params, read_toml
 
-# small but complete: model error, a disturbance on every joint, per-joint gains and eta
-CFG = T.LossConfig(horizon=2.0, dt=0.05, K=2, n_sub=16, w_tau=1.0, w_pl=10.0)  # 8 substeps diverge on a 0.74 s cycle
-SAMPLING = T.Sampling(q0_std=0.1, pl_vel=0.01, dist_max=0.002, model_error=0.05)
+BATCH = 16  # rows per rollout call: 2 pairs x 4 rows, and every other call here
+TINY = {
+    "name": "tiny",
+    "seed": 0,
+    "preset": "AAP1",
+    "case": "A",
+    "base": {"profile": "robust", "tol_q": 0.005, "tol_v": 0.005},
+    "run": {"dt": 0.05, "t_final": 100.0, "samples": 16, "chunk_size": BATCH},
+    "axes": {"q0_3": {"uniform": [0.7, 0.9]}},
+}
+SETTINGS = T.Settings(iters=12, train_rows=16, rows=4, pairs=2, sigma=0.3, lr=0.15, check_every=4, check_rows=16)
 
 
-@pytest.fixture(scope="module")
-def problem():
-    c, prob = T.setup("AAP1", "A")
-    cond = T.draw_conditions(c, 2, 3, 0, SAMPLING, 0.3)
-    return c, prob, cond
-
-
-def test_grad_matches_central_differences(problem):
-    """``loss_and_grad`` (jax.value_and_grad of the loss, what ``tune`` uses) vs central FD."""
-    c, prob, cond = problem
-    assert not np.allclose(np.asarray(cond.dist), 0) and not np.allclose(np.asarray(cond.plant.m), c["arm"].m)
-    raw = T.init_raw([1.3, 0.9], [1.6, 2.1], 2, shared=False, eta=(0.4, 0.6))
-
-    def f(r):
-        return float(T.loss_and_grad(r, CFG, prob, cond)[0][0])
-
-    (val, terms), g = T.loss_and_grad(raw, CFG, prob, cond)
-    assert all(float(terms[k]) > 0 for k in ("itse", "effort", "pl"))  # every term is live
-    flat, unravel = ravel_pytree(raw)
-    g_flat = np.asarray(ravel_pytree(g)[0])
-    eps = 1e-5
-    fd = np.array(
-        [(f(unravel(flat.at[i].add(eps))) - f(unravel(flat.at[i].add(-eps)))) / (2 * eps) for i in range(flat.size)]
-    )
-    assert np.all(np.abs(fd) > 1e-8)  # every parameter moves the loss
-    err = np.linalg.norm(g_flat - fd) / np.linalg.norm(fd)
-    assert err < 1e-4 and np.max(np.abs(g_flat - fd) / np.abs(fd)) < 1e-4, (g_flat, fd)
+def _toml(d: dict) -> str:
+    lines = [f'name = "{d["name"]}"', f"seed = {d['seed']}", f'preset = "{d["preset"]}"', f'case = "{d["case"]}"']
+    for table in ("base", "run"):
+        lines.append(f"[{table}]")
+        for k, v in d[table].items():
+            lines.append(f"{k} = " + (f'"{v}"' if isinstance(v, str) else str(v).lower()))
+    for name, spec in d["axes"].items():
+        lines.append(f"[axes.{name}]")
+        lines += [f"{k} = {v}" for k, v in spec.items()]
+    return "\n".join(lines) + "\n"
 
 
 @pytest.fixture(scope="module")
-def tuned():
-    res = T.tune(
-        "AAP1",
-        "A",
-        iters=6,
-        batch=2,
-        seed=3,
-        shared=False,
-        tune_eta=True,
-        lr=0.05,
-        cfg=CFG,
-        sampling=SAMPLING,
-        progress=False,
+def tiny_file(tmp_path_factory):
+    """The tiny sweep as a file, with a deliberately bad start (eta2 = 0.45: most rows time out)."""
+    path = tmp_path_factory.mktemp("tiny") / "tiny.toml"
+    bad = dict(TINY, base=dict(TINY["base"], eta2=0.45))
+    path.write_text(_toml(bad))
+    return path
+
+
+def test_es_gradient_matches_finite_differences_of_the_smoothed_objective():
+    """A hybrid-like score (two steps and a bowl) whose Gaussian smoothing is known in closed
+    form: the antithetic estimate of ``es_gradient`` converges to the central differences of
+    ``F_s``, though the pathwise derivative is 0 almost everywhere on the steps."""
+    sigma, z = 0.2, np.array([0.25, -0.1])
+
+    def f(Z):
+        return (Z[:, 0] > 0.3) + 2.0 * (Z[:, 1] > -0.2) + 0.5 * Z[:, 0] ** 2
+
+    def F(z):  # E f(z + sigma eps), eps ~ N(0, I)
+        return norm.cdf((z[0] - 0.3) / sigma) + 2 * norm.cdf((z[1] + 0.2) / sigma) + 0.5 * (z[0] ** 2 + sigma**2)
+
+    h = 1e-5
+    fd = np.array([(F(z + h * e) - F(z - h * e)) / (2 * h) for e in np.eye(2)])
+    eps = np.random.default_rng(0).standard_normal((400_000, 2))
+    g = T.es_gradient(f(z + sigma * eps), f(z - sigma * eps), eps, sigma)
+    np.testing.assert_allclose(g, fd, rtol=0.02)
+    assert np.all(np.abs(fd) > 0.5)  # both coordinates are live
+
+
+def test_space_stays_in_range_and_refuses_bad_names():
+    d = load_definition(TINY)
+    pool = T.Pool.draw(d, 2, 1)
+    sp = T.make_space(d, ["eta1", "P", "D_2", "approach_v"], {"eta1": (0.3, 0.9)}, pool)
+    start = np.array([0.7, 1.01, 1.775, 0.05])  # the robust profile's eta1, approach_v; case A's gains
+    X = sp.x(np.array([[-50.0, -50, -50, -50], [50, 50, 50, 50]]))
+    np.testing.assert_allclose(X, [[0.3, *(start[1:] / 4)], [0.9, *(start[1:] * 4)]], rtol=1e-12)
+    np.testing.assert_allclose(sp.x(sp.z0)[0], start, rtol=1e-12)
+    assert [k.log for k in sp.knobs] == [False, True, True, True]
+    for names, ranges, msg in (
+        (["tol_q"], None, "success tolerance"),
+        (["approach"], None, "a switch"),
+        (["bogus"], None, "not a controller option"),
+        (["eta1"], {"eta1": (0.2, 1.5)}, "outside the declared range"),
+        (["q0_3"], None, "not a controller option"),
+        (["dob_tau"], {"dob_tau": (0.6, 2.0)}, "outside its interval"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            T.make_space(d, names, ranges, pool)
+
+
+def test_row_scores():
+    met = dict(
+        status=np.array([0, 0, 1, 3, 4]),
+        t_converged=np.array([50.0, 100.0, np.nan, np.nan, np.nan]),
+        max_abs_tau=np.array([1.0, 3.0, 1.0, 1.0, 1.0]),
     )
-    return res
+    s = T.row_scores(met, T.Objective(t_final=200.0, tau_max=2.0))
+    np.testing.assert_allclose(s, [0.25, 0.5 + 0.5, 3.5, 3.0, 4.0])
 
 
-def test_adam_lowers_the_training_loss(tuned, problem):
-    h = tuned.history
-    assert h.shape == (6,) and np.all(np.isfinite(h))
-    assert h[-1] < h[0]
-    # the final parameters are better than the initial ones on the training batch
-    _, prob, cond = problem
-    raw = T.init_raw(
-        tuned.params["P"], tuned.params["D"], 2, shared=False, eta=(tuned.params["eta1"], tuned.params["eta2"])
+@pytest.fixture(scope="module")
+def tuned(tiny_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune")
+    res = T.tune(tiny_file, ["eta2"], settings=SETTINGS, held_out_rows=32, out=out, progress=False)
+    return res, out
+
+
+def test_tuned_beats_the_bad_start_on_held_out_rows(tuned):
+    res, out = tuned
+    tab = res["table"].set_index("setting")
+    assert tab.loc["defaults", "n"] == 32
+    assert res["values"]["es"]["eta2"] > 0.5  # moved away from 0.45
+    assert tab.loc["es", "success"] >= tab.loc["defaults", "success"] + 0.25, tab
+    assert tab.loc["es", "rollouts"] == SETTINGS.iters * BATCH + 4 * SETTINGS.check_rows
+    tr = res["traces"][0]
+    assert tr.checks[-1][1] < tr.checks[0][1]  # validation objective fell
+    text = (out / "tuned.toml").read_text()
+    assert 'status = "complete"' in text and 'method = "es"' in text
+    for name in ("comparison.csv", "comparison.md", "history.csv", "checks.csv", "progress.png"):
+        assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.slow  # compiles the single-run rollout of simulate: about 10 s more
+def test_tuned_toml_round_trips_through_sweep_and_simulate(tuned, tiny_file, tmp_path):
+    res, out = tuned
+    params = read_params(out / "tuned.toml")
+    assert params["profile"] == "robust" and params["eta2"] == res["values"]["es"]["eta2"]
+    assert read_toml(out / "tuned.toml")["tuning"]["sweep"] == str(tiny_file)
+    # sweep --params: the rows' results equal the tuner's own rollouts of the same rows and values
+    assert (
+        main(
+            [
+                "sweep",
+                str(tiny_file),
+                "--params",
+                str(out / "tuned.toml"),
+                "--out",
+                str(tmp_path / "sw"),
+                "--no-progress",
+            ]
+        )
+        == 0
     )
-    final = float(T.loss_and_grad(raw, CFG, prob, cond)[0][0])
-    assert final < h[0]
-    assert tuned.final_loss == pytest.approx(final, rel=1e-12)  # loss.png's last point: tuned.toml's loss
-    assert all(p > 0 for p in tuned.params["P"] + tuned.params["D"])
-    assert 0 < tuned.params["eta1"] < 1 and 0 < tuned.params["eta2"] < 1
+    from pmlum_jax.sweep import load_results
 
-
-@pytest.mark.slow
-def test_outputs_load_and_simulate(tuned, tmp_path):
-    T.compare(tuned, n_eval=2, t_final=5.0, dt=0.02, grid_n=2)
-    files = tuned.write(tmp_path / "tune")
-    assert {f.name for f in files} == {"tuned.toml", "loss.png", "comparison.csv", "comparison.md"}
-    assert all(f.stat().st_size > 0 for f in files)
-    df = tuned.comparison
-    assert list(df["gains"])[0] == "paper" and list(df["gains"])[-1] == "tuned" and len(df) == 3
-    assert "sb_margin = 0.3" in (tmp_path / "tune" / "comparison.md").read_text()
-    base = read_params(tmp_path / "tune" / "tuned.toml")
-    assert set(base) == {"P", "D", "eta1", "eta2"}
-    np.testing.assert_array_equal(base["P"], tuned.params["P"])
-    np.testing.assert_array_equal(base["D"], tuned.params["D"])
-    assert base["eta1"] == tuned.params["eta1"]
+    df, _ = load_results(tmp_path / "sw")
+    d = load_definition(tiny_file)
+    pool = T.Pool.draw(d, 0, d.seed)
+    met = res["evaluator"].run(pool, np.arange(len(pool)), np.full((len(pool), 1), params["eta2"]))
+    np.testing.assert_array_equal(df["t_converged"].to_numpy(), met["t_converged"])
+    np.testing.assert_array_equal(df["max_abs_tau"].to_numpy(), met["max_abs_tau"])
+    # simulate --params: the value reaches the run's settings
     rc = main(
         [
             "simulate",
             "--params",
-            str(tmp_path / "tune" / "tuned.toml"),
+            str(out / "tuned.toml"),
             "--t-final",
-            "5",
+            "1",
             "--dt",
-            "0.01",
+            "0.05",
             "--out",
             str(tmp_path / "sim"),
         ]
     )
     assert rc == 0
-    import json
-
-    summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
-    assert summary["t_final"] == 5
+    settings = json.loads((tmp_path / "sim" / "summary.json").read_text())["settings"]
+    assert settings["eta2"] == params["eta2"] and settings["profile"] == "robust"
 
 
-def test_shared_toml_is_scalar_and_bad_config_fails():
-    res = T.TuneResult(
-        params={"P": [2.0, 2.0], "D": [3.0, 3.0]},
-        initial={},
-        history=np.ones(1),
-        terms={},
-        path={},
-        preset="AAP1",
-        case="A",
-        shared=True,
-        tune_eta=False,
-        seed=0,
-        cfg=CFG,
-        sampling=SAMPLING,
-        options=dict(sb_margin=0.3, link_m_feedback=True),
-    )
-    text = res.toml()
-    assert "P = 2.0\n" in text and "eta1" not in text
-    with pytest.raises(ValueError, match="n_sub"):
-        T.LossConfig(n_sub=7)
-    assert pj.make_scenario  # the package API stays importable alongside
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["--tune", "tol_q"], "success tolerance"),
+        (["--tune", "link_m_feedback"], "a switch"),
+        (["--tune", "eta1", "--range", "eta1=0.5:1.2"], "outside the declared range"),
+        (["--tune", "eta1", "--iters", "0"], "'--iters' must be an integer >= 1"),
+        (["--tune", "eta1", "--pairs", "-1"], "'--pairs' must be an integer >= 1"),
+        (["--tune", "eta1", "--tau-max", "0"], "'--tau-max' must be a finite torque > 0"),
+        (["--tune", "eta1", "--tau-max", "-2"], "'--tau-max' must be a finite torque > 0"),
+        (["--tune", "eta1", "--range", "eta1"], "NAME=LO:HI"),
+    ],
+)
+def test_cli_refusals(args, msg, tiny_file, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(T, "rollout_batch", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    assert main(["tune", str(tiny_file), *args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pmlum: error: ") and msg in err and err.count("\n") == 1, err
+
+
+def test_cli_refuses_a_sweep_without_random_axes(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(T, "rollout_batch", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    grid = dict(TINY, axes={"q0_3": {"values": [0.7, 0.8]}})
+    (tmp_path / "grid.toml").write_text(_toml(grid))
+    assert main(["tune", str(tmp_path / "grid.toml"), "--tune", "eta1", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "no random axes" in err and err.count("\n") == 1
+
+
+def test_interrupt_writes_best_so_far_and_resumes(tiny_file, tmp_path, capsys, monkeypatch):
+    args = ["tune", str(tiny_file), "--tune", "eta2", "--iters", "6", "--train-rows", "16", "--rows", "4"]
+    args += ["--pairs", "2", "--sigma", "0.3", "--check-every", "2", "--check-rows", "16", "--held-out-rows", "16"]
+    args += ["--out", str(tmp_path / "o"), "--no-progress"]
+    real, calls = T.Evaluator.candidates, []
+
+    def flaky(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(T.Evaluator, "candidates", flaky)
+    assert main(args) == 130
+    assert "pmlum: interrupted: best parameters so far" in capsys.readouterr().err
+    toml = read_toml(tmp_path / "o" / "tuned.toml")
+    assert toml["tuning"]["status"] == "interrupted" and toml["tuning"]["iterations"] == 3
+    assert 0 < toml["base"]["eta2"] < 1
+    monkeypatch.setattr(T.Evaluator, "candidates", real)
+    done = []
+    monkeypatch.setattr(T.Evaluator, "candidates", lambda self, *a, **k: done.append(1) or real(self, *a, **k))
+    assert main(args) == 0
+    assert len(done) == 3  # resumed at iteration 3 of 6
+    assert read_toml(tmp_path / "o" / "tuned.toml")["tuning"]["status"] == "complete"
