@@ -47,7 +47,12 @@ def _run(scns, lanes, flags, monkeypatch):
     return jax.tree.map(np.asarray, run(S.stack(scns))[0])
 
 
-@pytest.mark.parametrize("lanes, flags", [(0, False), (1, True), (16, True)])
+SLOW = pytest.mark.slow  # the default set keeps one of each kind of check; CI runs all
+
+
+@pytest.mark.parametrize(
+    "lanes, flags", [pytest.param(0, False, marks=SLOW), pytest.param(1, True, marks=SLOW), (16, True)]
+)
 def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes, flags, monkeypatch):
     """Capacity 0 and no flags: every row does all the work (the reference); capacity 1: most
     event steps take the every-row branch; 16: the compacted one. The single runs skip what
@@ -102,6 +107,7 @@ def test_tiles_give_every_row_its_bits(monkeypatch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@SLOW
 def test_metrics_bits_do_not_depend_on_the_batch():
     """Every metric of a row is the same in a batch of 4096 and alone; the endpoint error was
     not (XLA's dot, sin and norm round differently in large batches; the unrolled form does not)."""
@@ -116,16 +122,23 @@ def test_metrics_bits_do_not_depend_on_the_batch():
             np.testing.assert_array_equal(batch[k][i], np.asarray(v), err_msg=f"row {i} {k}")
 
 
-def test_rollout_loops_are_compiled_whole():
-    """XLA compiles a rollout's loop as one function (``pmlum_jax.host``) only while its body
-    holds no scatter, sort or custom call; a change that adds one makes every kernel of the
-    step a separate dispatch again (a single run about 20 times slower)."""
+# XLA compiles a rollout's loop as one function (``pmlum_jax.host``) only while its body holds no
+# scatter, sort or custom call; a change that adds one makes every kernel of the step a separate
+# dispatch again (a single run about 20 times slower).
+
+
+def _compiled_whole(text):
+    return 'xla_cpu_small_call="true"' in text and " while(" not in text.split("ENTRY")[1]
+
+
+def test_a_single_rollout_loop_is_compiled_whole():
     assert "xla_cpu_small_while_loop_byte_threshold" in __import__("os").environ.get("XLA_FLAGS", "")
-    exact, modelled = _mixed_rows()
-    one = S.rollout.lower(exact[0], 4).compile().as_text()
+    assert _compiled_whole(S.rollout.lower(_mixed_rows()[0][0], 4).compile().as_text())
+
+
+@SLOW
+def test_batched_rollout_loops_are_compiled_whole():
     mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
-    for scns in (exact, modelled):
-        batch = S.stack(scns * len(jax.devices()))
-        text = S._rollout_batch.lower(batch, 4, False, jnp.ones((), jnp.int32), mesh).compile().as_text()
-        assert 'xla_cpu_small_call="true"' in text and " while(" not in text.split("ENTRY")[1]
-    assert 'xla_cpu_small_call="true"' in one
+    for scns in _mixed_rows():
+        lowered = S._rollout_batch.lower(S.stack(scns * len(jax.devices())), 4, False, jnp.ones((), jnp.int32), mesh)
+        assert _compiled_whole(lowered.compile().as_text())

@@ -61,35 +61,25 @@ def _entries(folder):
     return [p for p in folder.iterdir() if p.name.endswith("-cache")]
 
 
-ROLLOUT_21 = ROLLOUT.replace("rollout(scn, 20)", "rollout(scn, 21)")  # another executable
-
-
-def test_a_second_process_loads_the_compiled_rollout_from_the_cache(tmp_path):
-    env = dict(__import__("os").environ, PMLUM_JAX_CACHE=str(tmp_path / "xla"))
-    runs = [json.loads(_python(ROLLOUT, env)) for _ in range(2)]
-    assert any((tmp_path / "xla").iterdir())
-    assert runs[0][0] == 0 and runs[1][0] >= 1  # compiled, then loaded
-    assert runs[0][1] == runs[1][1]  # the same executable: the same bits
-
-
-def test_the_cache_is_bounded_and_evicts_the_least_recently_used(tmp_path):
-    env = dict(__import__("os").environ, PMLUM_JAX_CACHE=str(tmp_path / "xla"))
-    env.pop("JAX_COMPILATION_CACHE_MAX_SIZE", None)
+def test_the_compilation_cache_across_processes(tmp_path):
+    """Four fresh processes on one cache folder: an entry written unbounded (as before the bound)
+    is loaded by the next process with the same bits; a bounded process still writes new
+    entries beside it (JAX's warning that it cannot is an error here); with room for one entry,
+    the next compilation evicts the least recently used."""
     from pmlum_jax.host import CACHE_MAX_BYTES
 
-    assert _settings(env)["compilation_cache_max_size"] == CACHE_MAX_BYTES
-    _python(ROLLOUT, env)
-    (first,) = _entries(tmp_path / "xla")
-    # room for one entry only: the next compilation (another step count) evicts the first
-    _python(ROLLOUT_21, dict(env, JAX_COMPILATION_CACHE_MAX_SIZE=str(first.stat().st_size * 3 // 2)))
-    entries = _entries(tmp_path / "xla")
-    assert len(entries) == 1 and entries[0] != first
-
-
-def test_a_cache_written_unbounded_takes_new_entries_once_bounded(tmp_path):
     env = dict(__import__("os").environ, PMLUM_JAX_CACHE=str(tmp_path / "xla"))
     env.pop("JAX_COMPILATION_CACHE_MAX_SIZE", None)
-    _python(ROLLOUT, dict(env, JAX_COMPILATION_CACHE_MAX_SIZE="-1"))  # as pmlum_jax wrote it before the bound
-    # JAX warns (an error here) if it cannot write the entry
-    _python(ROLLOUT_21, env, "-W", "error::UserWarning")
+    assert _settings(env)["compilation_cache_max_size"] == CACHE_MAX_BYTES
+    runs = [json.loads(_python(ROLLOUT, dict(env, JAX_COMPILATION_CACHE_MAX_SIZE="-1")))]
+    (first,) = _entries(tmp_path / "xla")
+    runs.append(json.loads(_python(ROLLOUT, env, "-W", "error::UserWarning")))
+    assert runs[0][0] == 0 and runs[1][0] >= 1  # compiled, then loaded
+    assert runs[0][1] == runs[1][1]  # the same executable: the same bits
+    _python(ROLLOUT.replace("rollout(scn, 20)", "rollout(scn, 21)"), env, "-W", "error::UserWarning")
     assert len(_entries(tmp_path / "xla")) == 2
+    # room for one entry only: the next compilation (another step count) evicts both older ones
+    bound = str(first.stat().st_size * 3 // 2)
+    _python(ROLLOUT.replace("rollout(scn, 20)", "rollout(scn, 22)"), dict(env, JAX_COMPILATION_CACHE_MAX_SIZE=bound))
+    entries = _entries(tmp_path / "xla")
+    assert len(entries) == 1 and first not in entries
