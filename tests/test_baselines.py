@@ -92,6 +92,7 @@ def test_numba_hybrid_matches_engine(states):
     assert np.isfinite(met["t_switch"]).sum() >= 20 and met["n_cycles"].max() >= 5
 
 
+@pytest.mark.slow  # a check of the bench's baselines; the default set keeps the bitwise Numba one
 def test_numba_hybrid_matches_engine_on_every_transition():
     """A looser stop rule and tolerance box so that DONE, its re-steer and the fallback to
     STAGE1 happen within 150 s (STEER -> DONE, DONE -> STEER, STEER -> STAGE1 all occur)."""
@@ -102,12 +103,14 @@ def test_numba_hybrid_matches_engine_on_every_transition():
     assert {0, 1, 2, 3} <= statuses  # converged, not_switched, steering_failed, timeout
 
 
+@pytest.mark.slow  # a check of the bench's baselines; the default set keeps the bitwise Numba one
 def test_numpy_hybrid_matches_engine(states):
     """The NumPy full hybrid on the bench's scenario, 150 s (libm trig: agrees but for last bits)."""
     met, got = _compare_hybrid(*states, 15000, fn=bl.numpy_hybrid)
     assert np.isfinite(met["t_switch"]).sum() >= 20 and met["n_cycles"].max() >= 5
 
 
+@pytest.mark.slow  # a check of the bench's baselines; the default set keeps the bitwise Numba one
 def test_numpy_hybrid_engine_trig_on_every_transition():
     """With the engine's sincos the NumPy full hybrid gives the engine's bits through DONE,
     its re-steer and the fallback to STAGE1."""
