@@ -128,23 +128,34 @@ def replay(row: pd.Series, d: dict, t_final: float):
     return simulate(scn, t_final)
 
 
-def _level_figure(levels: dict):
+def _level_figure(levels: dict, t_final: float):
+    """Success per disturbance level of each study; ``t_final`` the runs' horizon [s] (the
+    y-label's 'held at'). Each study's rate labels sit on its own side of its points (the
+    first study's on the left, the second's on the right), so equal rates never overlap."""
     import matplotlib.pyplot as plt
     from matplotlib.ticker import PercentFormatter
 
     fig, ax = plt.subplots(figsize=(7.5, 3.8))
     for i, (name, t) in enumerate(levels.items()):
-        x = np.arange(len(t)) + (i - 0.5) * 0.18
+        side = -1 if i % 2 == 0 else 1
+        x = np.arange(len(t)) + side * 0.09
         yerr = np.clip(np.vstack([t["rate"] - t["95 % CI lo"], t["95 % CI hi"] - t["rate"]]), 0, None)
         ax.errorbar(x, t["rate"], yerr=yerr, fmt="o", capsize=4, ms=6, label=name)
         for xi, r in zip(x, t["rate"]):
-            ax.annotate(f"{100 * r:.1f} %", (xi, r), textcoords="offset points", xytext=(8, -3), fontsize=8)
+            ax.annotate(
+                f"{100 * r:.1f} %",
+                (xi, r),
+                textcoords="offset points",
+                xytext=(8 * side, -3),
+                ha="left" if side > 0 else "right",
+                fontsize=8,
+            )
     t = next(iter(levels.values()))
     ax.set_xticks(np.arange(len(t)), [f"{v:g}" for v in t["dist [N m]"]])
-    ax.set_xlim(-0.5, len(t) - 0.2)  # room for the labels right of the last points
+    ax.set_xlim(-0.6, len(t) - 0.4)  # room for the labels on both sides of the points
     ax.axhline(TARGET, color="k", ls="--", lw=1, label=f"target {TARGET:.0%} (robust rows)")
     ax.set_xlabel("disturbance on the active joints [N m]")
-    ax.set_ylabel("converged and held at 200 s")
+    ax.set_ylabel(f"converged and held at {t_final:g} s")
     ax.yaxis.set_major_formatter(PercentFormatter(1.0))
     ax.set_ylim(-0.03, 1.05)
     ax.grid(alpha=0.3)
@@ -172,9 +183,9 @@ def main(argv=None) -> dict:
         me[name] = model_error_effect(df)
         levels[name].to_csv(out / name / "success_by_level.csv", index=False)
         diags[name].to_csv(out / name / "failures.csv", index=False)
-    save(_level_figure(levels), out / "monte_carlo_levels.png")
     d0 = definition(STUDIES[0], a.quick)
     run = d0["run"]
+    save(_level_figure(levels, float(run["t_final"])), out / "monte_carlo_levels.png")
     lines = [
         "# Monte Carlo robustness of AAP1",
         "",

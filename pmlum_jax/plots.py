@@ -14,6 +14,33 @@ def wrap_angle(a):
     return np.pi - np.mod(np.pi - np.asarray(a), 2 * np.pi)
 
 
+def fit_text(fig, text, width_in: float):
+    """Re-wrap the lines of a Text artist, at word breaks, so that none is wider than
+    ``width_in`` inches (a title never runs past the figure's edges). Widths are measured on
+    the font's glyphs, without a renderer (drawing early would upset the constrained layout)."""
+    from matplotlib.textpath import TextToPath
+
+    tp, prop = TextToPath(), text.get_fontproperties()
+    limit = width_in * 72.0  # points
+
+    def width(s):
+        return tp.get_text_width_height_descent(s, prop, ismath=False)[0]
+
+    lines = []
+    for para in text.get_text().split("\n"):
+        line = ""
+        for word in para.split(" "):
+            trial = f"{line} {word}" if line else word
+            if line and width(trial) > limit:
+                lines.append(line)
+                line = word
+            else:
+                line = trial
+        lines.append(line)
+    text.set_text("\n".join(lines))
+    return text
+
+
 def _robust_limit(v, pct=99.0, ratio=3.0):
     """Symmetric y-limit of ``v`` and its largest magnitude: the max, or the ``pct`` percentile
     of ``|v|`` (padded) when the max is more than ``ratio`` times that (a few spikes)."""
@@ -54,17 +81,36 @@ def _band(ax, t, y, color, label, lw=1.0, log=False):
         ax.fill_between(tb, lo, hi, color=color, alpha=0.25, lw=0)
 
 
-def _steering_spans(ax, t, mode):
-    """Shade the intervals spent in stage 2 (steering or approach cycles)."""
-    if mode is None:
-        return False
-    on = np.isin(np.asarray(mode), (1, 3))  # controllers.STEER, APPROACH
-    if not on.any():
-        return False
+# shading of the cycles of link m: steering (stage 2, mode STEER) and the approach cycles of
+# stage 1 (mode APPROACH, docs/method.md §7.2), which run before the switch
+SPANS = ((1, "tab:blue", 0.08, "stage 2: steering cycles"), (3, "gold", 0.22, "approach cycles (stage 1, §7.2)"))
+# event lines: colours no joint curve uses (joints are C0..C3 for at most 4 joints)
+EVENTS = {
+    "t1": ("tab:purple", ":", "t1 (S_a reached)"),
+    "t_switch": ("k", "--", "stage switch"),
+    "t_converged": ("tab:brown", "-", "t_converged"),
+}
+TOL_COLOR = "tab:pink"
+
+
+def _spans(mode, value):
+    """(start, stop) index pairs of the runs of ``mode == value``."""
+    on = np.asarray(mode) == value
     edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(int), [0]])))
-    for a, b in zip(edges[::2], edges[1::2]):
-        ax.axvspan(t[a], t[min(b, len(t) - 1)], color="tab:blue", alpha=0.07, lw=0)
-    return True
+    return list(zip(edges[::2], edges[1::2]))
+
+
+def _steering_spans(ax, t, mode):
+    """Shade the steering cycles (stage 2) and, apart, the approach cycles of stage 1; returns
+    the values of :data:`SPANS` that were drawn."""
+    if mode is None:
+        return set()
+    drawn = set()
+    for value, color, alpha, _ in SPANS:
+        for a, b in _spans(mode, value):
+            ax.axvspan(t[a], t[min(b, len(t) - 1)], color=color, alpha=alpha, lw=0)
+            drawn.add(value)
+    return drawn
 
 
 def plot_trajectory(
@@ -96,7 +142,7 @@ def plot_trajectory(
     q = np.asarray(traj["q"], float)
     n = q.shape[1]
     q_d = np.asarray(q_d, float)
-    fig = plt.figure(figsize=(12, 9.6))
+    fig = plt.figure(figsize=(14, 9.6), layout="constrained")
     gs = fig.add_gridspec(3, 2, height_ratios=[1, 1, 1.15])
     a_q = fig.add_subplot(gs[0, 0])
     panels = [
@@ -157,19 +203,15 @@ def plot_trajectory(
     for i in range(n):
         _band(a_err, t, err[:, i], f"C{i}", f"|q{i + 1} - q{i + 1}d|", log=floor)
     if tol_q is not None and np.isfinite(tol_q):
-        a_err.axhline(tol_q, color="r", ls="--", lw=1.2, label=f"tol_q = {tol_q:g} rad")
-    a_err.set_ylim(floor, 1e3)  # wrapped errors are <= pi; the top decades hold the legend
+        a_err.axhline(tol_q, color=TOL_COLOR, ls="--", lw=1.2, label=f"tol_q = {tol_q:g} rad")
+    a_err.set_ylim(floor, 10.0)  # wrapped errors are <= pi
     final = ", ".join(f"{e:.2g}" for e in err[-1])
     err_title = f"angle errors, wrapped (final: {final} rad; floor {floor:g})" + (f"; {status}" if status else "")
 
-    events = [
-        (t1, "tab:green", ":", "t1 (S_a reached)"),
-        (t_switch, "k", "--", "stage switch"),
-        (t_converged, "tab:green", "-", "t_converged"),
-    ]
-    shaded = False
+    events = [(tv, *EVENTS[k]) for k, tv in (("t1", t1), ("t_switch", t_switch), ("t_converged", t_converged))]
+    shaded = set()
     for a in panels:
-        shaded = _steering_spans(a, t, traj.get("mode")) or shaded
+        shaded |= _steering_spans(a, t, traj.get("mode"))
         for tv, c, ls, lab in events:
             if tv is not None and np.isfinite(tv):
                 a.axvline(tv, color=c, ls=ls, lw=1.2, label=lab if a is a_err else None)
@@ -187,16 +229,19 @@ def plot_trajectory(
         if a is a_q and a_spin is not None:
             h2, l2 = a_spin.get_legend_handles_labels()
             handles, labels = handles + h2, labels + l2
-        if a is a_err and shaded:
+        if a is a_err:
             from matplotlib.patches import Patch
 
-            handles.append(Patch(color="tab:blue", alpha=0.15, label="stage 2 (shaded)"))
-            labels.append("stage 2 (shaded)")
-        a.legend(handles, labels, fontsize=7, loc="upper right", ncol=2 if a is not a_err else 5, framealpha=0.85)
+            for value, color, alpha, lab in SPANS:
+                if value in shaded:
+                    handles.append(Patch(color=color, alpha=min(2 * alpha, 1), label=lab))
+                    labels.append(lab)
+        # legends beside the panels, never over the data
+        right = 1.12 if a is a_q and a_spin is not None else 1.01  # clear of the spin axis' labels
+        a.legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(right, 1.0), borderaxespad=0)
     a_xy.set_xlabel("t [s]")
     a_tau.set_xlabel("t [s]")
     a_err.set_xlabel("t [s]")
     a_q.set_xlim(t[0], t[-1])
     fig.suptitle(title)
-    fig.tight_layout()
     return fig

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from .plots import fit_text  # noqa: E402
 from .simulation import STATUSES  # noqa: E402
 from .stats import wilson_interval as wilson_interval  # noqa: E402
 
@@ -105,6 +106,57 @@ def quantile_table(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+ENDPOINT_AXES = ("model_error", "model_error_L")  # the model errors that scale the link lengths
+
+
+def endpoint_error_cause(df: pd.DataFrame, axes=None) -> dict | None:
+    """How much of the converged rows' ``final_endpoint_error`` the model error explains.
+
+    ``final_endpoint_error`` is measured with the plant's link lengths (scaled by
+    ``1 + model_error``) against the endpoint of the joint targets in the controller's nominal
+    model, so a row whose joints sit at their targets still ends ``|model_error| |target|``
+    off. Over the converged rows with finite values, for the first of :data:`ENDPOINT_AXES`
+    that is a sweep axis (``axes``; default: a column of ``df``) and varies: **returns**
+    ``{axis, n, r}`` (Pearson correlation of the error with ``|axis|``), ``per_unit`` (median
+    error / |axis| [m]), ``max`` (largest error [m]); ``None`` when there is no such axis or
+    fewer than 3 such rows.
+    """
+    names = [a for a in ENDPOINT_AXES if a in df.columns and (axes is None or a in axes)]
+    if not names or "final_endpoint_error" not in df or not len(df):
+        return None
+    name = names[0]
+    ok = _success(df)
+    e = np.abs(df[name].to_numpy(float))[ok]
+    err = df["final_endpoint_error"].to_numpy(float)[ok]
+    keep = np.isfinite(e) & np.isfinite(err)
+    e, err = e[keep], err[keep]
+    if len(e) < 3 or np.ptp(e) == 0 or np.ptp(err) == 0:
+        return None
+    pos = e > 0
+    per_unit = float(np.median(err[pos] / e[pos])) if pos.any() else float("nan")
+    return dict(axis=name, n=int(len(e)), r=float(np.corrcoef(err, e)[0, 1]), per_unit=per_unit, max=float(err.max()))
+
+
+def endpoint_error_sentence(cause: dict | None) -> str:
+    """The report's sentence on :func:`endpoint_error_cause` ('' when there is nothing to say)."""
+    if not cause:
+        return ""
+    a, r = cause["axis"], cause["r"]
+    s = (
+        f"Among the {cause['n']} converged rows, final_endpoint_error correlates with |{a}| at "
+        f"r = {r:.5f} (median {_fmt(cause['per_unit'])} m per unit of |{a}|; largest error "
+        f"{_fmt(cause['max'])} m)."
+    )
+    if r >= 0.9:
+        s += (
+            " The endpoint error of a converged row is the model error's effect on the forward kinematics, "
+            f"not a miss of the controller: the endpoint is computed with the plant's link lengths (scaled by "
+            f"1 + {a}), the target from the controller's nominal model, so joints at their targets leave the "
+            "endpoint |model error| x |target| off. Success is judged on the joint angles and velocities."
+        )
+    return s
+
+
 # ----------------------------------------------------------------------------- figures
 
 
@@ -140,9 +192,20 @@ def _ci_ylim(tables) -> tuple[float, float]:
     return max(lo - pad, -0.02), min(hi + pad, 1.02)
 
 
+def category_labels(name: str, values) -> list[str]:
+    """Tick labels of the values of an axis drawn as categories: ``off``/``on`` for a switch,
+    else the values in up to 4 significant digits."""
+    if axis_unit(name) == "0/1" and set(np.asarray(values, float)) <= {0.0, 1.0}:
+        return ["on" if v else "off" for v in np.asarray(values, float)]
+    return [f"{float(v):.4g}" for v in values]
+
+
 def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
     """One panel per sweep axis: success rate with Wilson 95 % error bars.
 
+    An axis with at most ``bins`` distinct values (a grid, two levels, a switch) is drawn as
+    categories, evenly spaced and labelled with its values (:func:`category_labels`), without
+    a line between them; a continuous axis, in ``bins`` bins, as a line over the bin centres.
     The y-axis (in %, shared by the panels) spans the rates and their intervals, not always
     0-100 %; x-labels carry the axis's unit (:func:`axis_unit`).
     """
@@ -163,7 +226,7 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
         _no_data(panels[0, 0], "no sweep axes")
     for a, name in zip(panels.flat, axes):
         t = tables[name]
-        binned = len(t) and df[name].nunique() > bins
+        binned = bool(len(t)) and df[name].nunique() > bins
         a.set_title(f"success vs {name}" + (f" ({bins} bins)" if binned else ""), fontsize=10)
         unit = axis_unit(name)
         a.set_xlabel(f"{name} [{unit}]" if unit else name)
@@ -175,9 +238,15 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
             _no_data(a)
             continue
         yerr = np.clip(np.vstack([t["rate"] - t["lo"], t["hi"] - t["rate"]]), 0, None)  # rounding at k = 0, n
-        a.errorbar(t[name], t["rate"], yerr=yerr, fmt="o-", ms=4, capsize=3, lw=1)
-        a.xaxis.set_major_locator(plt.MaxNLocator(5))
-        a.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useOffset=False)
+        if binned:  # a continuous axis in bins: a line over the bin centres
+            a.errorbar(t[name], t["rate"], yerr=yerr, fmt="o-", ms=4, capsize=3, lw=1)
+            a.xaxis.set_major_locator(plt.MaxNLocator(5))
+            a.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useOffset=False)
+        else:  # the axis's own values (a grid, two levels, a switch): categories, evenly spaced
+            pos = np.arange(len(t))
+            a.errorbar(pos, t["rate"], yerr=yerr, fmt="o", ms=5, capsize=4)
+            a.set_xticks(pos, category_labels(name, t[name]))
+            a.set_xlim(-0.6, len(t) - 0.4)
     fig.suptitle(
         f"Success rate (status = converged) by sweep axis\n95 % Wilson CI; {len(df)} rows"
         + ("; y-axis zoomed to the rates and their CIs" if ylim[1] - ylim[0] < 0.9 else ""),
@@ -202,10 +271,14 @@ def _log_if_wide(ax, v):
         ax.set_xscale("log")
 
 
-def plot_ecdfs(df: pd.DataFrame):
+def plot_ecdfs(df: pd.DataFrame, axes=None):
     """ECDFs of ``t_converged`` (converged rows) and ``final_endpoint_error`` (all rows and
-    converged rows); log x axis where the values span two decades or more."""
+    converged rows); log x axis where the values span two decades or more. Where a model error
+    of the link lengths is a sweep axis (``axes``; default: a column of ``df``), the endpoint
+    panel's title gives its correlation with the converged rows' error
+    (:func:`endpoint_error_cause`)."""
     df = _checked(df, [])
+    cause = endpoint_error_cause(df, axes)
     ok = _success(df)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
     v = _ecdf(a1, df["t_converged"][ok], "converged")
@@ -217,6 +290,23 @@ def plot_ecdfs(df: pd.DataFrame):
     _log_if_wide(a2, np.sort(np.concatenate([va, vc])))
     a2.set_xlabel("final endpoint error [m]")
     a2.set_title("final endpoint error", fontsize=10)
+    if cause:
+        a2.set_title(
+            f"final endpoint error\nconverged rows: r(error, |{cause['axis']}|) = {cause['r']:.5f}", fontsize=9
+        )
+        note = (
+            f"Endpoint error of the converged rows: {_fmt(cause['per_unit'])} m per unit of |{cause['axis']}| "
+            f"(up to {_fmt(cause['max'])} m), r = {cause['r']:.5f}"
+            + (
+                ": the model error's effect on the forward kinematics (the plant's link lengths against the "
+                "controller's nominal model), not a miss; success is judged on the joints."
+                if cause["r"] >= 0.9
+                else "."
+            )
+        )
+        note = fit_text(fig, fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize=8.5), 0.95 * 10)
+        bottom_in = 0.08 + 0.16 * (note.get_text().count("\n") + 1)
+        fig.set_figheight(fig.get_figheight() + bottom_in)
     for a, vals in ((a1, v), (a2, va)):
         a.set_ylabel("fraction of rows")
         a.set_ylim(-0.02, 1.02)
@@ -226,7 +316,7 @@ def plot_ecdfs(df: pd.DataFrame):
         else:
             _no_data(a)
     fig.suptitle(f"Empirical CDFs; {len(df)} rows")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, bottom_in / fig.get_figheight() if cause else 0, 1, 1))
     return fig
 
 
@@ -304,6 +394,11 @@ def report_markdown(df: pd.DataFrame, axes, bins: int = 10, images=(), incomplet
         "",
         _md_table(quantile_table(df)),
         "",
+    ]
+    cause = endpoint_error_sentence(endpoint_error_cause(df, axes))
+    if cause:
+        md += ["**Endpoint error and model error.** " + cause, ""]
+    md += [
         "## Status",
         "",
         _md_table(status_counts(df)),
@@ -343,7 +438,7 @@ def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10, incomplet
     status_counts(df).to_csv(put("status_counts.csv"), index=False)
     figures = [
         ("success rate by axis", "success_by_axis.png", plot_success_by_axis(df, axes, bins)),
-        ("ECDFs", "ecdfs.png", plot_ecdfs(df)),
+        ("ECDFs", "ecdfs.png", plot_ecdfs(df, axes)),
         ("status counts", "status.png", plot_status(df)),
     ]
     for _, name, fig in figures:

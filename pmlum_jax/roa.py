@@ -28,12 +28,13 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import ListedColormap, SymLogNorm  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from . import controllers as C  # noqa: E402
 from .cases import PAPER, paper_case  # noqa: E402
 from .model import preset as _preset  # noqa: E402
 from .model import pvp_params  # noqa: E402
-from .plots import wrap_angle
+from .plots import fit_text, wrap_angle
 from .sweep import run_sweep  # noqa: E402
 
 NOT_ADMISSIBLE = "not_admissible"
@@ -539,11 +540,79 @@ def _zoom_box(g, x, y):
     return (xe[c0] - px, xe[c1] + px), (ye[r0] - py, ye[r1] + py)
 
 
-def _unresolved_dots(ax, g, x, y, handles):
-    bad = g["admissible"] & ~g["resolved"].fillna(True).astype(bool)
+_DOT = dict(ls="", marker="o", ms=2.4, mfc="k", mec="w", mew=0.4)  # visible on every map colour
+
+
+def _unresolved_dots(ax, g, x, y, handles=None):
+    """Mark the admissible cells whose first cycle has fewer than 20 steps (outcome not resolved)."""
+    bad = g["admissible"].astype(bool) & ~g["resolved"].fillna(True).astype(bool)
     if bad.any():
-        ax.plot(g.loc[bad, x], g.loc[bad, y], "k.", ms=2.5)
-        handles.append(plt.Line2D([], [], color="k", marker=".", ls="", label=f"T < {MIN_STEPS_PER_CYCLE} dt"))
+        ax.plot(g.loc[bad, x], g.loc[bad, y], **_DOT)
+        if handles is not None:
+            label = f"T < {MIN_STEPS_PER_CYCLE} dt: unresolved ({int(bad.sum())})"
+            handles.append(plt.Line2D([], [], **_DOT, label=label))
+    return int(bad.sum())
+
+
+def _share(x) -> str:
+    """A fraction in % with one decimal; 'n/a' (never 'nan%') when undefined."""
+    return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.1f} %"
+
+
+def _limits(values):
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return (float(v.min()), float(v.max())) if len(v) else (None, None)
+
+
+def _draw_cells(ax, g, x, y, value, pl, q2d, lims):
+    """The cells of one panel (or of its inset), colour by ``value``; the mesh with a colour
+    scale (or None) and the legend handles of what was drawn."""
+    adm = g["admissible"].to_numpy(bool)
+    ax.set_facecolor(GREY)
+    handles, im = [], None
+    if value == "cycles":
+        im = _mesh(
+            ax, g, x, y, np.where(g["converged"], g["n_cycles"], np.nan), cmap="viridis", vmin=lims[0], vmax=lims[1]
+        )
+        _solid(ax, g, x, y, g["outcome"].eq("failed"), FAILED)
+        _solid(ax, g, x, y, g["outcome"].eq("still_steering"), STEERING)
+        handles += [
+            Patch(color=FAILED, label="failed"),
+            Patch(color=STEERING, label=f"still steering at {g['t_final'].iloc[0]:g} s"),
+        ]
+    elif value == "log10_error":
+        err = np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12))
+        im = _mesh(ax, g, x, y, np.where(adm, err, np.nan), cmap="magma_r", vmin=lims[0], vmax=lims[1])
+    else:
+        names = list(OUTCOME_COLORS)
+        cat = outcome_category(g)
+        code = cat.map({s: k for k, s in enumerate(names)}).to_numpy(float)
+        _mesh(ax, g, x, y, code, cmap=ListedColormap(list(OUTCOME_COLORS.values())), vmin=-0.5, vmax=len(names) - 0.5)
+        counts = cat.value_counts()
+        handles += [Patch(color=c, label=f"{s} ({int(counts.get(s, 0))})") for s, c in OUTCOME_COLORS.items()]
+    if pl:
+        xe, ye = _edges(g[x]), _edges(g[y])
+        Q, V = np.meshgrid(np.linspace(xe[0], xe[-1], 2000), np.linspace(ye[0], ye[-1], 400))
+        ax.contour(Q, V, s_b_mask(Q, V, q2d).astype(float), levels=[0.5], colors="k", linewidths=1.3)
+        for e in (-np.pi, -np.pi / 2, 0.0, np.pi / 2, np.pi):
+            ax.axvline(e, color="0.3", lw=0.8, ls=":")
+        ax.axvline(q2d, color="tab:blue", lw=1.6, ls="--")
+        ax.axhline(0, color="0.3", lw=0.6)
+        handles += [
+            plt.Line2D([], [], color="k", lw=1.3, label="S_b (eq. 45)"),
+            plt.Line2D([], [], color="tab:blue", ls="--", label=f"q2d = {q2d:.4f}"),
+            plt.Line2D([], [], color="0.3", ls=":", label="quadrant edges"),
+        ]
+    else:
+        for e in (-np.pi / 2, 0.0, np.pi / 2):
+            ax.axvline(e, color="0.3", lw=0.8, ls=":")
+            ax.axhline(e, color="0.3", lw=0.8, ls=":")
+    _unresolved_dots(ax, g, x, y, handles)
+    return im, handles
+
+
+INSET_BELOW = 0.25  # the full (q2^0, v0) plane gets an enlarged inset of S_b below this admissible share
 
 
 def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None):
@@ -554,9 +623,13 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
     admissible cells) or ``"status"`` (the outcome of the criterion, :func:`outcome_category`:
     converged green, failed red, still steering orange, diverged purple). Non-admissible cells are grey, the
     S_b region (eq. 45) is outlined in black, q2d dashed blue, the quadrant edges 0, +-pi/2,
-    +-pi dotted, cells whose first cycle has fewer than 20 steps dotted. ``zoom`` limits the
-    axes to the admissible cells. A frame of :func:`initial_angle_map` is drawn over its two
-    angle axes (grey: never switched to stage 2). Returns the Figure.
+    +-pi dotted; admissible cells whose first cycle has fewer than 20 steps (unresolved) carry a
+    black dot, on every map. ``zoom`` limits the axes to the admissible cells; without it, a
+    (q2^0, v0) panel whose admissible cells are under :data:`INSET_BELOW` of the plane (AAP1:
+    2 %, a thin strip) shows them enlarged in an inset over the non-admissible half of the plane,
+    on the same colour scale. A frame of :func:`initial_angle_map` is drawn over its two
+    angle axes (grey: never switched to stage 2). Titles are wrapped to the figure's width;
+    a fraction with no cell to count is "n/a". Returns the Figure.
     """
     if value not in ("cycles", "log10_error", "status"):
         raise ValueError(f"'value' must be cycles, log10_error or status, got {value!r}")
@@ -571,54 +644,44 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
     nrow = -(-len(groups) // ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(6.4 * ncol, 4.6 * nrow), squeeze=False, layout="constrained")
     for ax, ((e1, e2), g) in zip(axes.flat, groups):
-        ax.set_facecolor(GREY)
         adm = g["admissible"].to_numpy(bool)
-        handles = [Patch(color=GREY, label="not admissible (S_b false)" if pl else "never switched")]
         if value == "cycles":
-            im = _mesh(ax, g, x, y, np.where(g["converged"], g["n_cycles"], np.nan), cmap="viridis")
-            fig.colorbar(im, ax=ax, label="steering cycles to convergence")
-            _solid(ax, g, x, y, g["outcome"].eq("failed"), FAILED)
-            _solid(ax, g, x, y, g["outcome"].eq("still_steering"), STEERING)
-            handles += [
-                Patch(color=FAILED, label="failed"),
-                Patch(color=STEERING, label=f"still steering at {g['t_final'].iloc[0]:g} s"),
-            ]
+            lims = _limits(np.where(g["converged"], g["n_cycles"], np.nan))
         elif value == "log10_error":
-            err = np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12))
-            im = _mesh(ax, g, x, y, np.where(adm, err, np.nan), cmap="magma_r")
-            fig.colorbar(im, ax=ax, label="log10 |PL error| at the horizon [rad]")
+            lims = _limits(np.where(adm, np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12)), np.nan))
         else:
-            names = list(OUTCOME_COLORS)
-            cat = outcome_category(g)
-            code = cat.map({s: k for k, s in enumerate(names)}).to_numpy(float)
-            _mesh(
-                ax, g, x, y, code, cmap=ListedColormap(list(OUTCOME_COLORS.values())), vmin=-0.5, vmax=len(names) - 0.5
-            )
-            counts = cat.value_counts()
-            handles += [Patch(color=c, label=f"{s} ({int(counts.get(s, 0))})") for s, c in OUTCOME_COLORS.items()]
+            lims = (None, None)
+        im, drawn = _draw_cells(ax, g, x, y, value, pl, q2d, lims)
+        handles = [Patch(color=GREY, label="not admissible (S_b false)" if pl else "never switched")] + drawn
+        if im is not None:
+            if lims[0] is None:  # nothing to colour: no scale to show
+                what = "converged cell" if value == "cycles" else "admissible cell"
+                handles.append(Patch(facecolor="none", edgecolor="none", label=f"(no {what}: no colour scale)"))
+            else:
+                label = (
+                    "steering cycles to convergence" if value == "cycles" else "log10 |PL error| at the horizon [rad]"
+                )
+                fig.colorbar(im, ax=ax, label=label)
+        for axis in (ax.xaxis, ax.yaxis):  # tick counts fixed, not by the axes' size: a stable layout
+            axis.set_major_locator(MaxNLocator(nbins=7, steps=[1, 2, 2.5, 5, 10]))
         if pl:
-            xe, ye = _edges(g[x]), _edges(g[y])
-            Q, V = np.meshgrid(np.linspace(xe[0], xe[-1], 2000), np.linspace(ye[0], ye[-1], 400))
-            ax.contour(Q, V, s_b_mask(Q, V, q2d).astype(float), levels=[0.5], colors="k", linewidths=1.3)
-            for e in (-np.pi, -np.pi / 2, 0.0, np.pi / 2, np.pi):
-                ax.axvline(e, color="0.3", lw=0.8, ls=":")
-            ax.axvline(q2d, color="tab:blue", lw=1.6, ls="--")
-            ax.axhline(0, color="0.3", lw=0.6)
-            handles += [
-                plt.Line2D([], [], color="k", lw=1.3, label="S_b (eq. 45)"),
-                plt.Line2D([], [], color="tab:blue", ls="--", label=f"q2d = {q2d:.4f}"),
-                plt.Line2D([], [], color="0.3", ls=":", label="quadrant edges"),
-            ]
-            _unresolved_dots(ax, g, x, y, handles)
             ax.set_xlabel("PL angle at the switch q2^0 [rad]")
             ax.set_ylabel("PL velocity at the switch v0 [rad/s]")
+            ye = _edges(g[y])
             xl, yl = _zoom_box(g, x, y) if zoom else ((-np.pi, np.pi), (ye[0], ye[-1]))
             ax.set_xlim(*xl)
             ax.set_ylim(*yl)
+            if not zoom and adm.any() and adm.mean() < INSET_BELOW:
+                zx, zy = _zoom_box(g, x, y)
+                left = 0.5 * (zx[0] + zx[1]) > 0  # S_b lies in one quadrant: the other half is grey
+                ins = ax.inset_axes([0.03 if left else 0.52, 0.07, 0.45, 0.86])
+                _draw_cells(ins, g, x, y, value, pl, q2d, lims)
+                ins.set_xlim(*zx)
+                ins.set_ylim(*zy)
+                ins.tick_params(labelsize=6, pad=1)
+                ins.set_title(f"S_b ({_share(adm.mean())} of the plane) enlarged", fontsize=7, pad=2)
+                ax.indicate_inset_zoom(ins, edgecolor="k", alpha=0.8)
         else:
-            for e in (-np.pi / 2, 0.0, np.pi / 2):
-                ax.axvline(e, color="0.3", lw=0.8, ls=":")
-                ax.axhline(e, color="0.3", lw=0.8, ls=":")
             p = str(g["preset"].iloc[0]) if "preset" in g else ""
             if p in PAPER:  # the paper's printed initial angles (signs lost in the source)
                 q0p = PAPER[p]["q0"]
@@ -630,13 +693,13 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
                 )
             ax.set_xlabel(f"initial angle {x} [rad]")
             ax.set_ylabel(f"initial angle {y} [rad]")
-        sub = g[adm]
-        frac = sub["converged"].mean() if len(sub) else float("nan")
-        ax.set_title(
-            f"{_eta_label(e1, e2)}: {'admissible' if pl else 'switched'} {adm.mean():.1%} of the cells, "
-            f"{frac:.1%} of them converged",
-            fontsize=9,
-        )
+        what = "admissible" if pl else "switched"
+        if adm.any():
+            head = f"{_eta_label(e1, e2)}: {what} {_share(adm.mean())} of the cells, "
+            head += f"{_share(g.loc[adm, 'converged'].mean())} of them converged"
+        else:
+            head = f"{_eta_label(e1, e2)}: no cell {what} (0 of {len(g)}), no outcome to count"
+        fit_text(fig, ax.set_title(head, fontsize=9), 6.4 * 0.8)
         ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, frameon=False)
     for ax in axes.flat[len(groups) :]:
         ax.set_visible(False)
@@ -648,7 +711,7 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
             f"converged = in tolerance from t_converged to the horizon, within "
             f"{int(df['n_cycles_max'].iloc[0])} cycles)"
         )
-    fig.suptitle(title, fontsize=10)
+    fit_text(fig, fig.suptitle(title, fontsize=10), fig.get_figwidth() * 0.95)
     return fig
 
 
@@ -657,7 +720,7 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
     cells (:func:`one_cycle_map`), one row per (eta pair, period correction).
 
     Symmetric-log colour scale (linear within +-0.01); cells whose first cycle has fewer than
-    20 steps are dotted. Returns the Figure.
+    20 steps carry a black dot. Returns the Figure.
     """
     groups = list(df.groupby(["eta1", "eta2", "period_correction"], sort=False))
     fig, axes = plt.subplots(len(groups), 2, figsize=(11, 3.7 * len(groups)), squeeze=False)
@@ -677,15 +740,13 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
             ax.set_xlabel("q2^0 [rad]")
             ax.set_ylabel("v0 [rad/s]")
             med = g.loc[g["resolved"], col].abs().median()
-            ax.set_title(
-                f"{_eta_label(e1, e2)}, period correction {'on' if pc else 'off'}: median |misfit| {med:.3g}",
-                fontsize=9,
-            )
+            head = f"{_eta_label(e1, e2)}, period correction {'on' if pc else 'off'}: median |misfit| {med:.3g}"
+            fit_text(fig, ax.set_title(head, fontsize=9), 5.5 * 0.8)
     if title is None:
         title = (
             f"{df['preset'].iloc[0]}: one steering cycle vs eta1, eta2 (eqs. 27, 36, 41, 43; "
             f"dt {df['dt'].iloc[0]:g} s; dots: T < {MIN_STEPS_PER_CYCLE} dt)"
         )
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.18 * (title.count("\n") + 1)) / fig.get_figheight()))
+    st = fit_text(fig, fig.suptitle(title, fontsize=10), fig.get_figwidth() * 0.95)
+    fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.18 * (st.get_text().count("\n") + 1)) / fig.get_figheight()))
     return fig

@@ -4,6 +4,7 @@ import json
 import sys
 import types
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
@@ -19,6 +20,13 @@ from pmlum_jax.report import (
     wilson_interval,
 )
 from pmlum_jax.simulation import STATUSES
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
 
 # dist = 0: 90 of 100 converge; dist = 0.002: 10 of 100. P takes 4 values independently of dist.
 RATES = {0.0: 90, 0.002: 10}
@@ -181,3 +189,160 @@ def test_cli_report(tmp_path, monkeypatch, capsys):
     t = pd.read_csv(tmp_path / "r" / "success_by_P.csv")
     assert t["successes"].tolist() == [26, 26, 24, 24]
     assert "100 of 200 = 0.500" in (tmp_path / "r" / "report.md").read_text()
+
+
+# ----------------------------------------------------------------------------- figures (issue 18)
+
+
+def _inside(fig, artists):
+    """Every artist's drawn box lies within the figure (nothing clipped at an edge)."""
+    fig.canvas.draw()
+    r, box = fig.canvas.get_renderer(), fig.bbox
+    for t in artists:
+        if t.get_text():
+            bb = t.get_window_extent(r)
+            assert box.x0 - 1 <= bb.x0 and bb.x1 <= box.x1 + 1 and box.y0 - 1 <= bb.y0 and bb.y1 <= box.y1 + 1, (
+                t.get_text()
+            )
+
+
+def _titles(fig):
+    return [fig._suptitle] * (fig._suptitle is not None) + [a.title for a in fig.axes] + list(fig.texts)
+
+
+def grid_frame(n=400, seed=0):
+    """Two-level sb_margin, a switch, a continuous angle and a model error whose converged rows end
+    |model_error| x 0.8 m off (the forward kinematics of a plant with scaled links)."""
+    rng = np.random.default_rng(seed)
+    me = rng.uniform(-0.1, 0.1, n)
+    lf = rng.choice([0.0, 1.0], n)
+    ok = rng.uniform(size=n) < 0.5 + 0.4 * lf
+    return pd.DataFrame(
+        {
+            "q0_3": rng.uniform(0.5, 1.1, n),
+            "sb_margin": rng.choice([0.3, 0.5], n),
+            "link_m_feedback": lf,
+            "model_error": me,
+            "status": np.where(ok, "converged", "timeout"),
+            "t_converged": np.where(ok, 50.0, np.nan),
+            "final_endpoint_error": np.where(ok, 0.8 * np.abs(me) + 1e-6 * rng.uniform(size=n), 0.5),
+        }
+    )
+
+
+def test_grid_and_switch_axes_are_drawn_as_categories():
+    df = grid_frame()
+    fig = plot_success_by_axis(df, ["q0_3", "sb_margin", "link_m_feedback"], bins=10)
+    cont, sb, lf = fig.axes[:3]
+    assert [t.get_text() for t in sb.get_xticklabels()] == ["0.3", "0.5"]
+    assert [t.get_text() for t in lf.get_xticklabels()] == ["off", "on"]
+    assert list(sb.get_xticks()) == [0, 1] and list(lf.get_xticks()) == [0, 1]
+    for a in (sb, lf):  # points with error bars, no line drawn between the categories
+        assert all(line.get_linestyle() == "None" for line in a.lines if len(line.get_xdata()) == 2)
+    assert any(line.get_linestyle() == "-" for line in cont.lines)  # the binned angle: a line
+    assert not any(t.get_text() in ("0.3", "0.5") for t in cont.get_xticklabels())
+    _inside(fig, _titles(fig))
+
+
+def test_endpoint_error_cause_is_stated_where_model_error_is_an_axis(tmp_path):
+    from pmlum_jax.report import endpoint_error_cause
+
+    df = grid_frame()
+    c = endpoint_error_cause(df, ["model_error"])
+    assert c["axis"] == "model_error" and c["n"] == int(df["status"].eq("converged").sum())
+    assert c["r"] > 0.9999 and c["per_unit"] == pytest.approx(0.8, rel=1e-3)
+    assert c["max"] == pytest.approx(df.loc[df["status"] == "converged", "final_endpoint_error"].max())
+    paths = robustness_report(df, ["q0_3", "sb_margin", "model_error"], tmp_path / "r")
+    md = paths["report.md"].read_text()
+    assert f"r = {c['r']:.5f}" in md and "forward kinematics" in md
+    fig = plot_ecdfs(df, ["model_error"])
+    texts = " ".join(t.get_text() for t in _titles(fig))
+    assert f"{c['r']:.5f}" in texts and "forward kinematics" in texts
+    _inside(fig, _titles(fig))
+    # no model error axis (or only 'dist'): no claim
+    assert endpoint_error_cause(df, ["q0_3"]) is None
+    assert "forward kinematics" not in (robustness_report(df, ["q0_3"], tmp_path / "s")["report.md"]).read_text()
+    # an error the model error does not explain: the correlation, without the claim
+    noisy = df.assign(final_endpoint_error=np.random.default_rng(1).uniform(0, 0.1, len(df)))
+    md = robustness_report(noisy, ["model_error"], tmp_path / "t")["report.md"].read_text()
+    assert "correlates with |model_error|" in md and "forward kinematics" not in md
+
+
+def _trajectory(n_t=2001, t_end=100.0):
+    """A synthetic 3-joint run: approach cycles at 20-30 s (before the switch), steering from
+    40 s, done from 80 s; every curve near the top of its panel at the start."""
+    t = np.linspace(0, t_end, n_t)
+    mode = np.select([(t >= 20) & (t < 30), (t >= 40) & (t < 80), t >= 80], [3, 1, 2], 0)
+    q_d = np.array([0.7, 0.6, -1.8])
+    q = q_d + np.exp(-t / 10)[:, None] * np.array([0.5, 0.3, 1.0])
+    return (
+        {
+            "t": t,
+            "mode": mode,
+            "q": q,
+            "qd": np.gradient(q, t, axis=0),
+            "tau": np.cos(t)[:, None] * np.array([0.1, 0.2]),
+            "endpoint": np.c_[0.4 + 0.1 * np.exp(-t / 10), 0.7 + 0.1 * np.exp(-t / 10)],
+        },
+        q_d,
+    )
+
+
+def test_trajectory_figure_legends_colours_and_stage_shading():
+    from matplotlib.colors import to_hex
+
+    from pmlum_jax.plots import EVENTS, plot_trajectory
+
+    traj, q_d = _trajectory()
+    fig = plot_trajectory(
+        traj, q_d, (0.4, 0.7), 40.0, "synthetic", t1=15.0, t_converged=85.0, tol_q=1e-3, status="converged"
+    )
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    panels = [a for a in fig.axes if a.get_legend() is not None]
+    assert len(panels) == 5
+    for a in panels:  # legends beside the panels, off the data
+        lb, ab = a.get_legend().get_window_extent(r), a.get_window_extent(r)
+        assert lb.x0 >= ab.x1 - 1, a.get_title()
+    a_q, a_err = fig.axes[0], panels[-1]
+    curves = {to_hex(line.get_color()) for line in a_q.lines if line.get_label().startswith("q")}
+    events = {lab: to_hex(c) for c, _, lab in EVENTS.values()}
+    assert len(curves) == 3 and len(set(events.values())) == 3
+    assert not curves & set(events.values())  # t1, t_converged: not q3's green, not each other's
+    drawn = {line.get_label(): to_hex(line.get_color()) for line in a_err.lines}
+    assert drawn["t1 (S_a reached)"] == events["t1 (S_a reached)"] != drawn["t_converged"]
+    labels = [t.get_text() for t in a_err.get_legend().get_texts()]
+    assert "stage 2: steering cycles" in labels and "approach cycles (stage 1, §7.2)" in labels
+    # the stage-2 shading starts at the switch; the approach cycles before it are shaded apart
+    blue = [p for p in a_err.patches if to_hex(p.get_facecolor()) == to_hex("tab:blue")]
+    gold = [p for p in a_err.patches if to_hex(p.get_facecolor()) == to_hex("gold")]
+    assert blue and min(p.get_x() for p in blue) >= 40.0 - 1e-9
+    assert gold and max(p.get_x() + p.get_width() for p in gold) <= 40.0
+    _inside(fig, _titles(fig))
+
+
+def test_monte_carlo_level_figure_labels_follow_the_run():
+    from analysis.monte_carlo import _level_figure
+
+    def table(rates):
+        return pd.DataFrame(
+            {
+                "dist [N m]": [0.0, 2e-5, 5e-5, 2e-4],
+                "rate": rates,
+                "95 % CI lo": np.maximum(np.array(rates) - 0.05, 0),
+                "95 % CI hi": np.minimum(np.array(rates) + 0.05, 1),
+            }
+        )
+
+    levels = {"mc_aap1": table([0.0, 0.0, 0.1, 0.9]), "mc_aap1_robust": table([0.0, 0.0, 0.1, 0.95])}
+    fig = _level_figure(levels, 40.0)
+    ax = fig.axes[0]
+    assert ax.get_ylabel() == "converged and held at 40 s"  # the run's horizon, not the full study's
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    boxes = [t.get_window_extent(r) for t in ax.texts]
+    assert len(boxes) == 8
+    for i in range(len(boxes)):  # equal rates of the two studies: the labels do not overlap
+        for j in range(i + 1, len(boxes)):
+            assert not boxes[i].overlaps(boxes[j]), (ax.texts[i].get_text(), ax.texts[j].get_text())
+    _inside(fig, list(ax.texts) + _titles(fig))

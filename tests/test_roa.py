@@ -3,6 +3,7 @@
 import json
 
 import matplotlib.image as mpimg
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
@@ -10,6 +11,14 @@ from pmlum_jax import roa
 from pmlum_jax.cli import main
 
 PI = np.pi
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
 Q_GRID = roa.pl_angle_grid(12) + 0.05  # 12 angles over the circle, none on a quadrant edge
 V_GRID = np.linspace(-0.2, 0.2, 7)
 
@@ -186,3 +195,100 @@ def test_cli_writes_tables_figures_and_summary(tmp_path, capsys):
     assert "admissible_frac" in md and "misfit_q_median_abs" in md
     assert main(["roa", "--preset", "nope", "--out", str(out)]) == 2
     assert "unknown preset" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- figures and flags (issue 18)
+
+
+def _inside(fig):
+    """The suptitle and every panel title lie within the figure, and none says nan."""
+    fig.canvas.draw()
+    r, box = fig.canvas.get_renderer(), fig.bbox
+    texts = [fig._suptitle] + [a.title for a in fig.axes if a.get_visible()]
+    for t in texts:
+        if t is None or not t.get_text():
+            continue
+        bb = t.get_window_extent(r)
+        assert box.x0 - 1 <= bb.x0 and bb.x1 <= box.x1 + 1 and bb.y1 <= box.y1 + 1, t.get_text()
+        assert "nan" not in t.get_text().lower(), t.get_text()
+    return texts
+
+
+def _dots(ax):
+    return [line for line in ax.lines if line.get_marker() == "o" and line.get_markerfacecolor() == "k"]
+
+
+def test_map_titles_fit_say_n_a_and_unresolved_cells_are_dotted(roa_frames):
+    for value in ("cycles", "status", "log10_error"):  # one panel: the narrowest figure
+        _inside(roa.plot_roa(roa_frames[0.9], value=value))
+    empty = roa_frames[-1.8458]  # no cell of this grid in S_b
+    fig = roa.plot_roa(empty)
+    texts = [t.get_text() for t in _inside(fig)]
+    assert any("no cell admissible (0 of 84)" in t for t in texts)
+    # unresolved admissible cells carry a dot on every map, the initial-angle maps included
+    df = roa_frames[0.9].copy()
+    bad = df["admissible"] & (df["q20"] > 1.0)
+    df["resolved"] = ~bad
+    for value in ("cycles", "status"):
+        fig = roa.plot_roa(df, value=value, zoom=True)
+        (dots,) = _dots(fig.axes[0])
+        assert len(dots.get_xdata()) == bad.sum() > 0
+    angles = df.rename(columns={"q20": "q0_2", "v0": "q0_3"}).drop(columns="q2d").assign(q2d=-1.8)
+    for value in ("cycles", "status"):
+        fig = roa.plot_roa(angles, value=value)
+        (dots,) = _dots(fig.axes[0])
+        assert len(dots.get_xdata()) == bad.sum()
+        assert any("unresolved" in t.get_text() for t in fig.axes[0].get_legend().get_texts())
+        _inside(fig)
+
+
+def test_full_plane_map_shows_s_b_enlarged_in_an_inset(roa_frames):
+    df = roa_frames[0.9]
+    assert df["admissible"].mean() < roa.INSET_BELOW
+    fig = roa.plot_roa(df)
+    (ins,) = fig.axes[0].child_axes
+    qa = df.loc[df["admissible"], "q20"]
+    lo, hi = ins.get_xlim()
+    assert lo <= qa.min() and qa.max() <= hi and hi - lo < 0.5 * (2 * PI)  # zoomed on the S_b cells
+    assert "enlarged" in ins.get_title()
+    assert not roa.plot_roa(df, zoom=True).axes[0].child_axes  # the zoomed map needs none
+    _inside(fig)
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--t-final", "0"], "--t-final"),
+        (["--t-final", "-5"], "--t-final"),
+        (["--t-final", "0.013"], "--t-final"),
+        (["--dt", "-0.01"], "--dt"),
+        (["--dt", "0"], "--dt"),
+        (["--dt", "0.003"], "--t-final"),  # the default 400 s is not whole steps of 0.003 s
+        (["--over-initial-angles", "--t-final", "0"], "--t-final"),
+        (["--nq", "1"], "--nq"),
+        (["--nv", "0"], "--nv"),
+        (["--vmax", "0"], "--vmax"),
+        (["--n-cycles-max", "0"], "--n-cycles-max"),
+        (["--eta", "1.5", "0.5"], "--eta"),
+        (["--sb-margin", "2"], "--sb-margin"),
+        (["--over-initial-angles", "--angles", "2", "2"], "--angles"),
+    ],
+)
+def test_cli_flags_are_checked_before_computing(tmp_path, capsys, monkeypatch, argv, flag):
+    import pmlum_jax.cli.roa as cli_roa
+
+    def never(*a, **k):
+        raise AssertionError("a map was computed")
+
+    for name in ("roa_map", "initial_angle_map", "one_cycle_map"):
+        monkeypatch.setattr(cli_roa, name, never)
+    out = tmp_path / "r"
+    assert main(["roa", *argv, "--no-progress", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert (
+        len(err) == 1
+        and err[0].startswith(f"pmlum: error: '{flag}' must be")
+        or (err[0].startswith(f"pmlum: error: '{flag}' = ") and "whole number of steps" in err[0])
+    ), err
+    assert "<dict>" not in err[0] and "run." not in err[0]
+    assert not out.exists()  # nothing written either

@@ -151,13 +151,55 @@ def _md(df: pd.DataFrame) -> str:
     return df.to_markdown(index=False, floatfmt=".3g").replace(" nan ", " n/a ")
 
 
-def cmd_roa(a):
+def _check_args(a) -> float:
+    """Every flag checked before anything is compiled or written, one line naming the flag
+    (as the sweep checks its keys); fills the defaults of ``--nq``; **returns** the horizon."""
+    import math
+
+    from ..errors import UserError
+    from ..params import BY_NAME, check_values
+    from ..simulation import n_steps_for
+
     if a.preset.upper() not in PAPER:
-        raise ValueError(f"unknown preset '{a.preset}'; accepted: {', '.join(PAPER)}")
+        raise UserError(f"unknown preset '{a.preset}'; accepted: {', '.join(PAPER)}")
     if a.nq is None:
         a.nq = 41 if a.over_initial_angles else 361
-    if a.nq < 2 or a.nv < 2 or a.vmax <= 0:
-        raise ValueError("'--nq' and '--nv' must be >= 2 and '--vmax' > 0")
+    for flag, v in (("--nq", a.nq), ("--nv", a.nv)):
+        if v < 2:
+            raise UserError(f"'{flag}' must be an integer >= 2, got {v}")
+    if not (math.isfinite(a.vmax) and a.vmax > 0):
+        raise UserError(f"'--vmax' must be a finite number > 0 rad/s, got {a.vmax:g}")
+    if a.q2d is not None and not math.isfinite(a.q2d):
+        raise UserError(f"'--q2d' must be a finite angle [rad], got {a.q2d:g}")
+    if a.n_cycles_max < 1:
+        raise UserError(f"'--n-cycles-max' must be an integer >= 1, got {a.n_cycles_max}")
+    n = len(PAPER[a.preset.upper()]["q0"])
+    i, j = a.angles
+    if a.over_initial_angles and not (1 <= i <= n and 1 <= j <= n and i != j):
+        raise UserError(f"'--angles' must be two different joints in 1..{n}, got {i} {j}")
+    for e in a.eta or []:
+        for name, v in zip(("eta1", "eta2"), e):
+            try:
+                check_values(name, v)
+            except UserError:
+                raise UserError(f"'--eta' must be {BY_NAME[name].accepted()} (eta1 and eta2), got {v:g}") from None
+    for name in control_from_args(a, skip=_SKIP):
+        try:
+            check_values(name, getattr(a, name))
+        except UserError as err:
+            raise UserError(str(err).replace(f"'{name}'", f"'{BY_NAME[name].flag}'")) from None
+    t_final = (150.0 if a.over_initial_angles else 400.0) if a.t_final is None else a.t_final
+    try:  # the horizon and the step as a sweep's run.t_final and run.dt are checked
+        n_steps_for(t_final, a.dt)
+    except UserError as err:
+        msg = str(err).replace("'t_final'", "'--t-final'").replace("'dt'", "'--dt'")
+        default = a.t_final is None and msg.startswith("'--t-final'")
+        raise UserError(msg + (" (the default horizon)" if default else "")) from None
+    return float(t_final)
+
+
+def cmd_roa(a):
+    t_final = _check_args(a)
     etas = [tuple(e) for e in (a.eta or [[0.5, 0.5]])]
     options = control_from_args(a, skip=_SKIP) | ({"profile": a.profile} if a.profile else {})
     out = _prepare_out(a, Path(a.out) if a.out else new_out_dir(f"roa-{a.preset.upper()}"))
@@ -171,7 +213,6 @@ def cmd_roa(a):
     )
     figs, tables, lines = {}, {}, [f"# Where the steering works: {a.preset.upper()}", ""]
     if a.over_initial_angles:
-        t_final = a.t_final or 150.0
         i, j = a.angles
         df = initial_angle_map(
             a.preset,
@@ -197,7 +238,6 @@ def cmd_roa(a):
         figs["initial_angles_status.png"] = plot_roa(df, value="status")
         figs["initial_angles_cycles.png"] = plot_roa(df, value="cycles")
     else:
-        t_final = a.t_final or 400.0
         df = roa_map(
             a.preset,
             pl_angle_grid(a.nq),
