@@ -202,7 +202,8 @@ def page(s, pvp, summ, ft, lit, rob, s_lit, s_rob, oc, soc, times) -> list[str]:
         ]
     lines += [
         "",
-        "![ROA over (q2^0, v0), full circle](roa/pvp_circle.png)",
+        f"![ROA over (q2^0, v0), full circle; S_b, {_pct(adm['admissible_frac'])} of the plane, enlarged in the "
+        "inset](roa/pvp_circle.png)",
         "",
         "![ROA zoomed on S_b: cycles](roa/pvp_zoom_cycles.png)",
         "",

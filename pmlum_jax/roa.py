@@ -740,7 +740,8 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
             ax.set_xlabel("q2^0 [rad]")
             ax.set_ylabel("v0 [rad/s]")
             med = g.loc[g["resolved"], col].abs().median()
-            head = f"{_eta_label(e1, e2)}, period correction {'on' if pc else 'off'}: median |misfit| {med:.3g}"
+            med = f"{med:.3g}" if np.isfinite(med) else "n/a (no cell with T >= 20 dt)"
+            head = f"{_eta_label(e1, e2)}, period correction {'on' if pc else 'off'}: median |misfit| {med}"
             fit_text(fig, ax.set_title(head, fontsize=9), 5.5 * 0.8)
     if title is None:
         title = (

@@ -218,9 +218,11 @@ def _dots(ax):
     return [line for line in ax.lines if line.get_marker() == "o" and line.get_markerfacecolor() == "k"]
 
 
-def test_map_titles_fit_say_n_a_and_unresolved_cells_are_dotted(roa_frames):
+def test_map_titles_fit_say_n_a_and_unresolved_cells_are_dotted(roa_frames, one_cycle):
     for value in ("cycles", "status", "log10_error"):  # one panel: the narrowest figure
         _inside(roa.plot_roa(roa_frames[0.9], value=value))
+    texts = _inside(roa.plot_one_cycle(one_cycle[one_cycle["eta2"] == 0.5].assign(resolved=False)))
+    assert any("median |misfit| n/a" in t.get_text() for t in texts)
     empty = roa_frames[-1.8458]  # no cell of this grid in S_b
     fig = roa.plot_roa(empty)
     texts = [t.get_text() for t in _inside(fig)]
