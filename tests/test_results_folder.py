@@ -5,6 +5,7 @@ that do not answer. One tiny sweep shape (AAP1, 6 rows a chunk, 1 500 steps) ser
 the shape tests/test_sweep.py compiles too."""
 
 import json
+import re
 import shutil
 import signal
 import socket
@@ -20,7 +21,7 @@ import pytest
 
 from pmlum_jax.cli import main
 from pmlum_jax.errors import UserError
-from pmlum_jax.sweep import load_definition, load_results, rerun_row, run_sweep
+from pmlum_jax.sweep import dry_run, load_definition, load_results, rerun_row, run_sweep
 from pmlum_jax.sweep import run as sweep_run
 
 TOML = """
@@ -242,3 +243,28 @@ def test_dask_scheduler_that_does_not_answer_is_one_line(tmp_path, capsys, monke
     finally:
         srv.close()
     assert not (tmp_path / "o" / "manifest.json").exists()  # refused before anything was written
+
+
+def test_dry_run_estimate_is_within_2x_of_the_sweep_and_a_second_needs_no_compile(done, tmp_path, monkeypatch):
+    monkeypatch.setenv("PMLUM_JAX_TIMINGS", str(tmp_path / "timings.json"))  # no record of this machine yet
+    path = tmp_path / "many.toml"
+    path.write_text(TOML.format(lo=-0.05).replace("samples = 12", "samples = 240"))  # 40 chunks of the shared shape
+    d = load_definition(str(path))
+
+    def estimate():
+        line = dry_run(d)
+        return float(re.search(r"estimated ([\d.e+]+) s here", line).group(1)), line
+
+    est, line = estimate()  # calibrated: the shape's compile is this process's (the fixture compiled it)
+    assert "timed now over 1500 steps" in line
+    walls = []
+    for out in ("out", "again"):  # the faster of two: the machine may be shared
+        t0 = time.perf_counter()
+        run_sweep(d, tmp_path / out, progress=False)
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
+    assert 0.5 <= est / wall <= 2, (line, wall)
+    t0 = time.perf_counter()
+    again, line = estimate()  # from the sweep's own record: nothing compiled or run
+    assert "from the sweep of" in line and time.perf_counter() - t0 < 0.5
+    assert 0.5 <= again / wall <= 2, (line, wall)

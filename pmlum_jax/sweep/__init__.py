@@ -2,7 +2,8 @@
 
 Split by concern: :mod:`.definition` (the schema, its validation, the frozen
 :class:`SweepDefinition`), :mod:`.rows` (rows and their stacked scenarios) and :mod:`.run`
-(execution, local or Dask, and the Parquet/manifest storage).
+(execution, local or Dask, the Parquet/manifest storage and its checks) and :mod:`.timing`
+(what each compiled shape cost on this machine, for the dry run).
 """
 
 from .definition import BASE_KEYS as BASE_KEYS
@@ -17,6 +18,7 @@ from .rows import build_rows as build_rows
 from .rows import plan_chunks as plan_chunks
 from .rows import rows_scenario as rows_scenario
 from .run import METRICS as METRICS
+from .run import chunk_meta as chunk_meta
 from .run import dry_run as dry_run
 from .run import load_results as load_results
 from .run import rerun_row as rerun_row

@@ -313,10 +313,13 @@ def from_manifest(d: dict) -> dict:
     return raw
 
 
-# Bytes per row per column of the rows table and the results (float64), and for each row's
-# status string, with the copies a sweep makes (concatenating its chunks): see _check_size.
+# Bytes per value of the rows table and the results (float64, with the copies a sweep makes
+# when it reads its chunks back), per row for its status string and the random draws' work
+# space, and per row of a model-error sweep, whose validation stacks every row's plant (see
+# sweep_bytes).
 COLUMN_BYTES = 16
 ROW_BYTES = 240
+MODEL_ERROR_BYTES = 500
 
 
 def available_memory() -> int | None:
@@ -355,19 +358,22 @@ def estimate_rows(raw: dict, samples: int) -> tuple[int, str]:
     return int(np.prod([float(v) for v in factors.values()])), max(factors, key=factors.get)
 
 
-def sweep_bytes(n_rows: int, n_axes: int, n_links: int) -> int:
-    """Memory a sweep of ``n_rows`` rows takes for its rows table and results: the rows' columns
-    (``row``, ``seed``, the axes) and the results' (those and 12 metrics, ``n_links`` final
-    errors, the status), measured on CPython/pandas as :data:`COLUMN_BYTES` per value with the
-    copies the sweep makes, plus :data:`ROW_BYTES` per row for the status strings and the
-    random draws' work space."""
-    return n_rows * (COLUMN_BYTES * (2 * (2 + n_axes) + 12 + n_links) + ROW_BYTES)
+def sweep_bytes(n_rows: int, n_axes: int, n_links: int, model_error: bool = False) -> int:
+    """Memory a sweep of ``n_rows`` rows takes for its rows table and results: :data:`COLUMN_BYTES`
+    per value of the rows' columns (``row``, ``seed``, the axes) and the results' (those, 12
+    metrics, ``n_links`` final errors), :data:`ROW_BYTES` per row, and :data:`MODEL_ERROR_BYTES`
+    per row of a model-error sweep. Peak resident memory measured (CPython 3.11, pandas 2):
+    1 176 B/row for ``mc_aap1_robust.toml`` at 500 000 rows (estimate 1 252), 559 B/row for
+    ``sb_region.toml`` at 598 600 rows (estimate 624)."""
+    per_row = COLUMN_BYTES * (2 * (2 + n_axes) + 12 + n_links) + ROW_BYTES + (MODEL_ERROR_BYTES if model_error else 0)
+    return n_rows * per_row
 
 
 def _check_size(raw, samples, max_bytes, fail):
     n_rows, key = estimate_rows(raw, samples)
     n_links = max([len(a) for a in PRESETS.values()] + [len(raw.get("arm", {}).get("m", []))])
-    need = sweep_bytes(n_rows, len(raw.get("axes", {})), n_links)
+    axes = dict(raw.get("axes", {}))
+    need = sweep_bytes(n_rows, len(axes), n_links, any(str(k).startswith("model_error") for k in axes))
     limit = available_memory() if max_bytes is None else max_bytes
     if limit is not None and need > limit:
         fail(

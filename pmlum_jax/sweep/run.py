@@ -18,6 +18,7 @@ are allowed). A lock file (:data:`LOCK_NAME`) keeps a second sweep out of a fold
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -32,6 +33,7 @@ from .. import __version__
 from ..errors import UserError
 from ..simulation import STATUSES, rollout_batch
 from ..stats import outcome_summary
+from . import timing
 from .definition import SweepDefinition, load_definition
 from .rows import chunk_rows, plan_chunks, rows_scenario
 
@@ -51,6 +53,8 @@ METRICS = (
 )
 CALIBRATION_STEPS = 200  # fewest steps of the dry run's timing of each compiled shape (dry_run)
 CALIBRATION_ROW_STEPS = 10**6  # row-steps of that timing, if the horizon has them
+CACHE_LOAD = 0.25  # a compiled rollout's load from the compilation cache over its compile (README: 1.5 s / 6.7 s)
+SWEEP_OVERHEAD_S = 0.1  # a sweep's own work besides its chunks: manifest, versions, reading the chunks back
 LAYOUT = "balanced"  # how rows are cut into chunks (plan_chunks); a result folder records it
 LOCK_NAME = ".sweep.lock"  # in a result folder: held (an OS file lock) while a sweep writes there
 META_KEY = b"pmlum_jax"  # a chunk file's Parquet key-value metadata: definition hash, chunk, rows
@@ -88,15 +92,54 @@ def _collect(rows: pd.DataFrame, B: int, met) -> pd.DataFrame:
 
 def _run_local(d, rows, chunks, pending, finish):
     """The chunks one after another, each started before the previous one's table is built
-    and written, so the host's work overlaps the next chunk's computation."""
+    and written, so the host's work overlaps the next chunk's computation. What each compiled
+    shape cost is recorded for the dry run (:mod:`.timing`)."""
     running, size = None, chunk_rows(chunks)
-    for i in pending:
-        started = (i, _launch(d, rows.loc[chunks[i]], size))
+    compiled, done_at = [], []  # per pending chunk: compile seconds of its launch, time it was written
+    with timing.CompileClock() as clock:
+        t0 = time.perf_counter()
+        for i in pending:
+            c = clock.seconds
+            started = (i, _launch(d, rows.loc[chunks[i]], size))
+            compiled.append(clock.seconds - c)
+            if running is not None:
+                finish(running[0], _collect(*running[1]))
+                done_at.append(time.perf_counter())
+            running = started
         if running is not None:
             finish(running[0], _collect(*running[1]))
-        running = started
-    if running is not None:
-        finish(running[0], _collect(*running[1]))
+            done_at.append(time.perf_counter())
+    _record(d, rows, chunks, pending, size, compiled, np.diff([t0] + done_at))
+
+
+def _record(d, rows, chunks, pending, size, compiled, intervals):
+    """Each link count's compile seconds and seconds per step (host work included) of a local
+    run: chunk j's interval holds its run and the launch (compile) of chunk j + 1."""
+    if not len(pending):
+        return
+    nxt = list(compiled[1:]) + [0.0]
+    run_s = [iv - c for iv, c in zip(intervals, nxt)]
+    run_s[0] -= compiled[0]
+    by_links: dict[int, list[int]] = {}
+    for j, i in enumerate(pending):
+        by_links.setdefault(_links(d, rows.loc[chunks[i][:1]]), []).append(j)
+
+    def compile_s(key, js):  # nothing compiled: the process had it already; keep the machine's figure
+        seen = max(compiled[j] for j in js)
+        old = timing.read(key) if seen < 0.01 else None
+        return round(old["compile_s"] if old else seen, 4)
+
+    timing.write(
+        {
+            (key := timing.shape_key(d, links, size)): {
+                "compile_s": compile_s(key, js),
+                "step_s": float(np.median([max(run_s[j], 0.0) for j in js])) / d.run.n_steps,
+                "chunks": len(js),
+                "source": "sweep",
+            }
+            for links, js in by_links.items()
+        }
+    )
 
 
 def _write_atomic(df: pd.DataFrame, path: Path, meta: dict | None = None):
@@ -205,6 +248,8 @@ def _lock(out: Path):
             f"{out} is in use by another sweep (it holds the lock {out / LOCK_NAME}); wait for it to finish, "
             f"or use another --out"
         ) from None
+    except OSError as e:
+        raise UserError(f"'--out' {out}: cannot write its lock file ({e.strerror or e})") from None
     return lock
 
 
@@ -438,7 +483,7 @@ def load_results(path) -> tuple[pd.DataFrame, dict]:
     d = chunks = None
     if "definition" in manifest:
         try:
-            d = load_definition(manifest["definition"])
+            d = load_definition(manifest["definition"], max_bytes=math.inf)  # its rows exist: no size bound
         except UserError as e:
             raise UserError(f"{manifest_path}: its definition is not valid ({e})") from None
         if manifest.get("hash") not in (None, d.hash):
@@ -491,16 +536,22 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def dry_run(d: SweepDefinition) -> str:
-    """Row count, chunking and a time estimate measured on this machine, in seconds.
+    """Row count, chunking and a time estimate for this machine, in seconds.
 
-    The sweep's compiled shapes (one per link count: every chunk is padded to one size) are
-    timed here: each runs the first chunk of its rows at the sweep's padded size, twice, for
-    ``k`` steps, :data:`CALIBRATION_ROW_STEPS` row-steps (at least :data:`CALIBRATION_STEPS`,
-    at most the horizon), so that the call's fixed cost is small against its steps. The first
-    call compiles (or loads from the compilation cache) and runs, the second only runs; the
-    estimate is the compile time of each link count plus every chunk's steps at its measured
-    step time. The host work of a chunk (its scenario and table) is left out: the sweep
-    overlaps it with the next chunk's computation.
+    Each compiled shape of the sweep (one per link count: every chunk is padded to one size)
+    is costed from what this machine recorded of it (:mod:`.timing`: the last sweep or dry run
+    of the same shape), without compiling anything. A shape without a record is timed here and
+    recorded: the first chunk of its rows runs at the sweep's padded size, twice, for
+    :data:`CALIBRATION_ROW_STEPS` row-steps (at least :data:`CALIBRATION_STEPS` steps, at most
+    the horizon), so that the call's fixed cost is small against its steps; the first call
+    compiles (or loads from the compilation cache) and runs, the second only runs. A timing
+    over the whole horizon has compiled the sweep's own shape into the compilation cache, so
+    the sweep's compile is then costed at :data:`CACHE_LOAD` of it. A chunk's
+    host work (its scenario and table) is timed too: the sweep overlaps it with the next
+    chunk's computation, so a chunk takes the longer of the two.
+
+    The estimate: each link count's compile seconds plus its chunks' steps at the step time,
+    plus :data:`SWEEP_OVERHEAD_S`.
     """
     rows = d.rows
     chunks = plan_chunks(d, rows)
@@ -510,26 +561,54 @@ def dry_run(d: SweepDefinition) -> str:
     by_links: dict[int, list[int]] = {}
     for i, c in enumerate(chunks):
         by_links.setdefault(_links(d, rows.loc[c[:1]]), []).append(i)
-    compile_s, est = [], 0.0
-    for group in by_links.values():
-        batch, B = rows_scenario(d, rows.loc[chunks[group[0]]])
-        pad = np.concatenate([np.arange(B), np.full(max(size, 2) - B, B - 1)])
-        batch = jax.tree.map(lambda x, pad=pad: x[pad], batch)
-        times = []
-        for _ in range(2):
-            t = time.perf_counter()
-            jax.block_until_ready(rollout_batch(batch, k))
-            times.append(time.perf_counter() - t)
-        compile_s.append(max(times[0] - times[1], 0.0))
-        est += compile_s[-1] + len(group) * times[1] * n_steps / k
-    rate = len(chunks) * size * n_steps / max(est - sum(compile_s), 1e-9)
+    est, compile_s, sources, new = SWEEP_OVERHEAD_S, [], [], {}
+    for links, group in by_links.items():
+        key = timing.shape_key(d, links, size)
+        rec = timing.read(key)
+        if rec is None:
+            rec = new[key] = _calibrate(d, rows.loc[chunks[group[0]]], size, k)
+            sources.append(f"timed now over {k} steps")
+        else:
+            sources.append(f"the {rec.get('source', 'sweep')} of {rec.get('when', '?')}")
+        compile_s.append(rec["compile_s"])
+        est += rec["compile_s"] + len(group) * n_steps * rec["step_s"]
+    timing.write(new)
+    rate = len(chunks) * size * n_steps / max(est - sum(compile_s) - SWEEP_OVERHEAD_S, 1e-9)
     return (
         f"{d.source}: {len(rows)} rows ({', '.join(d.axes) or 'no axes'}), "
         f"{len(chunks)} chunks of {size} rows (<= {d.run.chunk_size}), {n_steps} steps of "
-        f"{d.run.dt} s each; estimated {est:.0f} s here (measured now over {k} steps: {rate:.2g} "
-        f"trajectory-steps/s, compile {' + '.join(f'{c:.1f}' for c in compile_s)} s for "
-        f"{len(by_links)} link count{'s' if len(by_links) > 1 else ''})"
+        f"{d.run.dt} s each; estimated {est:.2g} s here ({rate:.2g} trajectory-steps/s, compile "
+        f"{' + '.join(f'{c:.1f}' for c in compile_s)} s for {len(by_links)} link "
+        f"count{'s' if len(by_links) > 1 else ''}; from {', '.join(dict.fromkeys(sources))})"
     )
+
+
+def _calibrate(d: SweepDefinition, rows: pd.DataFrame, size: int, k: int) -> dict:
+    """Compile seconds and seconds per step (host work included) of one chunk's shape, timed
+    over ``k`` steps (see :func:`dry_run`)."""
+    import io
+
+    times, host = [], []
+    for _ in range(2):  # the second of each: no first-call costs
+        t = time.perf_counter()
+        batch, B = rows_scenario(d, rows)
+        pad = np.concatenate([np.arange(B), np.full(max(size, 2) - B, B - 1)])
+        batch = jax.tree.map(lambda x, pad=pad: x[pad], batch)
+        t1 = time.perf_counter()
+        met = jax.block_until_ready(rollout_batch(batch, k))
+        t2 = time.perf_counter()
+        _collect(rows, B, met).to_parquet(io.BytesIO(), index=False)
+        times.append(t2 - t1)
+        host.append(time.perf_counter() - t2 + t1 - t)
+    host = host[1]
+    compile_s = max(times[0] - times[1], 0.0)
+    if k == d.run.n_steps and jax.config.jax_compilation_cache_dir:
+        compile_s *= CACHE_LOAD  # this compiled the sweep's own shape: the sweep loads it from the cache
+    return {
+        "compile_s": round(compile_s, 4),
+        "step_s": max(times[1] / k, host / d.run.n_steps),  # the sweep overlaps the two
+        "source": "dry run",
+    }
 
 
 def _links(d: SweepDefinition, rows: pd.DataFrame) -> int:
