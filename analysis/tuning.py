@@ -1,206 +1,553 @@
-"""Gradient tuning of the stage-1 gains of AAP1 case A against the paper's gains and a grid,
-judged on held-out conditions with the real hybrid controller (what ``pmlum tune`` runs).
+"""Tuning the robust profile: the Monte Carlo distribution and the paper's 12 cases.
 
-:func:`pmlum_jax.tuning.tune` (optax Adam on the smooth surrogate loss), then
-:func:`pmlum_jax.tuning.compare` (paper gains, best point of a shared-gain grid, tuned gains,
-each on the same held-out conditions through ``rollout_batch``). Writes ``tuning.md`` and
-``tuning/`` (``tuned.toml``, ``loss.png``, ``comparison.csv``/``.md``, ``grid.csv``,
-``comparison.png``).
+1. ``sweeps/mc_aap1_robust.toml``: :func:`pmlum_jax.tuning.tune` (what ``pmlum tune`` runs) with
+   ES, CMA-ES and random search at the same budget, each judged on the same held-out rows
+   against the robust defaults; a sensitivity map of held-out success over 2-D slices.
+2. The paper's cases, per preset (its three cases, case C's torque on the active joints):
+   ES on the 3 rows at a coarser step, then the paper's step (1 ms) and horizon (150 s).
+
+Writes ``tuning.md`` and ``tuning/`` (figures, CSVs and the parameter files
+``mc_aap1_robust.toml``, ``paper_<PRESET>.toml``, ready for ``--params``). The tuning runs
+are checkpointed under ``results/analysis/tuning`` (a re-run resumes).
 
     python -m analysis.tuning [--quick] [--out DIR]
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 
-from pmlum_jax.report import wilson_interval
-from pmlum_jax.tuning import compare, comparison_markdown, tune
+from pmlum_jax import tuning as T
+from pmlum_jax.cases import PAPER, paper_case
+from pmlum_jax.sweep import load_definition
 
-from ._common import Timer, fmt, footer, md, out_dir, parser, save
+from ._common import RESULTS, SWEEPS, Timer, cpu, fmt, footer, machine_line, md, out_dir, parser, save
 
 NAME = "tuning"
+MC = dict(
+    sweep=str(SWEEPS / "mc_aap1_robust.toml"),
+    names=["P", "D", "e1", "e2", "eta1", "eta2", "approach_v"],
+    methods=("es", "cma", "random"),
+    settings=dict(iters=100, train_rows=1000, rows=64, pairs=4, sigma=0.1, lr=0.05, check_every=10, check_rows=512),
+    held_out_rows=1024,
+    out=str(RESULTS / "analysis" / "tuning" / "mc"),
+)
+SLICES = (("e1", "e2"), ("eta1", "eta2"), ("P", "D"), ("approach_v", "eta2"))
+PAPER_NAMES = ["eta1", "eta2", "e1", "e2", "approach_v", "approach_T", "sb_margin"]
+PAPER_RUN = dict(dt=0.005, t_final=150.0, verify_dt=1e-3)
+PAPER_SETTINGS = dict(iters=60, train_rows=3, rows=3, pairs=8, sigma=0.1, lr=0.05, check_every=5, check_rows=3)
 
 
 def settings(quick: bool) -> dict:
     if quick:
-        return dict(iters=3, batch=2, n_eval=4, grid_n=2, t_final=20.0, dt=0.02)
-    return dict(iters=150, batch=16, n_eval=64, grid_n=4, t_final=300.0, dt=0.01)
-
-
-def _figure(cmp: pd.DataFrame):
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import PercentFormatter
-
-    n = cmp["n"].to_numpy()
-    k = np.round(cmp["success_rate"].to_numpy() * n).astype(int)
-    lo, hi = wilson_interval(k, n)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4.0), layout="constrained")
-    x = np.arange(len(cmp))
-    ax.bar(x, cmp["success_rate"], color=["0.6", "C1", "C0"][: len(cmp)])
-    ax.errorbar(
-        x,
-        cmp["success_rate"],
-        yerr=np.clip(np.vstack([cmp["success_rate"] - lo, hi - cmp["success_rate"]]), 0, None),
-        fmt="none",
-        ecolor="k",
-        capsize=5,
+        return dict(
+            mc=dict(MC, names=["eta1", "e1"], out=None, held_out_rows=8),
+            mc_run=dict(dt=0.05, t_final=20.0),
+            mc_settings=dict(iters=2, train_rows=8, rows=3, pairs=2, sigma=0.1, lr=0.05, check_every=1, check_rows=8),
+            slices=(("eta1", "e1"),),
+            grid=3,
+            slice_rows=4,
+            presets=("AAP1",),
+            paper_run=dict(dt=0.05, t_final=20.0, verify_dt=0.05),
+            paper_settings=dict(PAPER_SETTINGS, iters=2, pairs=2, check_every=1),
+        )
+    return dict(
+        mc=MC,
+        mc_run=None,
+        mc_settings=MC["settings"],
+        slices=SLICES,
+        grid=8,
+        slice_rows=64,
+        presets=tuple(PAPER),
+        paper_run=PAPER_RUN,
+        paper_settings=PAPER_SETTINGS,
     )
-    for xi, (kk, nn) in enumerate(zip(k, n)):
-        ax.text(xi, 0.01, f"{kk} / {nn}", ha="center", va="bottom", fontsize=9)
-    ax.set_xticks(x, cmp["gains"], fontsize=9)
-    ax.yaxis.set_major_formatter(PercentFormatter(1.0))
-    ax.set_ylim(0, max(0.1, float(np.nanmax(hi)) * 1.15))
-    ax.set_ylabel("converged on held-out conditions")
-    ax.set_title("success (95 % Wilson CI)", fontsize=10)
-    ax.grid(axis="y", alpha=0.3)
-    bx.bar(x - 0.2, cmp["t1_median"], 0.4, label="median t1 [s]", color="C2")
-    bx.bar(x + 0.2, cmp["t_converged_median"], 0.4, label="median t_converged [s] (converged rows)", color="C4")
-    bx2 = bx.twinx()
-    bx2.plot(x, cmp["max_abs_tau"], "kD", label="max |tau| [N m] (right)")
-    bx2.set_ylabel("max |tau| [N m]")
-    bx.set_xticks(x, cmp["gains"], fontsize=9)
-    bx.set_ylabel("time [s]")
-    bx.set_title("speed and effort", fontsize=10)
-    h1, l1 = bx.get_legend_handles_labels()
-    h2, l2 = bx2.get_legend_handles_labels()
-    bx.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
-    bx.grid(axis="y", alpha=0.3)
+
+
+# --- the Monte Carlo distribution ------------------------------------------------------------
+
+
+def sensitivity(res, pairs, n: int, rows: int) -> pd.DataFrame:
+    """Held-out success over ``n x n`` grids of two tuned options (the others at the ES
+    result), on the first ``rows`` held-out rows; the grids span each option's interval
+    (``z`` in [-2.5, 2.5])."""
+    space, ev, held = res["space"], res["evaluator"], res["pools"]["held"]
+    z_es = res["traces"][0].best_z
+    idx = np.arange(min(rows, len(held)))
+    grid = np.linspace(-2.5, 2.5, n)
+    out = []
+    for a, b in pairs:
+        ia, ib = space.names.index(a), space.names.index(b)
+        Z = np.repeat(z_es[None], n * n, axis=0)
+        Z[:, ia], Z[:, ib] = np.repeat(grid, n), np.tile(grid, n)
+        met = ev.run(held, np.tile(idx, len(Z)), np.repeat(space.x(Z), len(idx), axis=0))
+        ok = (met["status"] == 0).reshape(len(Z), len(idx))
+        X = space.x(Z)
+        for j in range(len(Z)):
+            out.append(dict(slice=f"{a}/{b}", x_name=a, y_name=b, x=X[j, ia], y=X[j, ib], success=ok[j].mean()))
+    return pd.DataFrame(out)
+
+
+def _sensitivity_figure(sens: pd.DataFrame, res):
+    import matplotlib.pyplot as plt
+
+    space = res["space"]
+    z_es = res["traces"][0].best_z
+    x_es, x0 = space.values(z_es), space.values(space.z0)
+    slices = list(dict.fromkeys(sens["slice"]))
+    fig, axes = plt.subplots(1, len(slices), figsize=(4.3 * len(slices), 4.0), layout="constrained", squeeze=False)
+    for ax, name in zip(axes[0], slices):
+        s = sens[sens["slice"] == name]
+        a, b = s["x_name"].iloc[0], s["y_name"].iloc[0]
+        xs, ys = np.unique(s["x"]), np.unique(s["y"])
+        P = s.pivot_table(index="y", columns="x", values="success").to_numpy()
+        im = ax.pcolormesh(_edges(xs, space, a), _edges(ys, space, b), P, vmin=0, vmax=1, cmap="viridis")
+        ax.plot(x0[a], x0[b], "w^", ms=9, mec="k", label="defaults")
+        ax.plot(x_es[a], x_es[b], "r*", ms=12, mec="k", label="ES result")
+        for ax_name, axis in ((a, "x"), (b, "y")):
+            k = space.knobs[space.names.index(ax_name)]
+            if k.log:
+                getattr(ax, f"set_{axis}scale")("log")
+            getattr(ax, f"set_{axis}label")(f"{ax_name} [{k.unit or '-'}]")
+        ax.set_title(f"{a} x {b} (others at the ES result)", fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
+    fig.colorbar(im, ax=axes[0].tolist(), label="held-out success", shrink=0.9)
     return fig
 
 
-def _mostly_timeout(cmp: pd.DataFrame) -> bool:
-    """Whether, for every setting, timeout is the most frequent failure status."""
-    for text in cmp["statuses"]:
-        counts = {k: int(v) for k, v in (x.rsplit(" ", 1) for x in text.split(", "))}
-        fails = {k: v for k, v in counts.items() if k != "converged"}
-        if fails and max(fails, key=fails.get) != "timeout":
-            return False
-    return True
+def _edges(v, space, name):
+    """Cell edges of a sensitivity grid: the grid is uniform in z, so are its edges."""
+    k = space.knobs[space.names.index(name)]
+    z = np.asarray(k.z(v), float)
+    h = (z[-1] - z[0]) / max(len(z) - 1, 1)
+    return k.x(np.linspace(z[0] - h / 2, z[-1] + h / 2, len(z) + 1))
+
+
+def _comparison_figure(tab: pd.DataFrame):
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import PercentFormatter
+
+    labels = [T.LABELS[s] for s in tab["setting"]]
+    x = np.arange(len(tab))
+    fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(13, 4.2), layout="constrained")
+    ax.bar(x, tab["success"], color=[f"C{i}" if i else "0.6" for i in range(len(tab))])
+    err = np.vstack([tab["success"] - tab["ci_lo"], tab["ci_hi"] - tab["success"]])
+    ax.errorbar(x, tab["success"], yerr=np.clip(err, 0, None), fmt="none", ecolor="k", capsize=5)
+    lo = max(0.0, float(tab["ci_lo"].min()) - 0.03)
+    ax.set_ylim(lo, 1.0)
+    for xi, (k, n) in enumerate(zip(tab["converged"], tab["n"])):
+        ax.text(xi, lo + 0.004, f"{k}/{n}", ha="center", va="bottom", fontsize=8, color="w")
+    ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+    ax.set_title("held-out success (95 % Wilson interval)", fontsize=10)
+    bx.bar(x - 0.2, tab["t_conv_median"], 0.4, label="median", color="C2")
+    bx.bar(x + 0.2, tab["t_conv_p95"], 0.4, label="p95", color="C4")
+    bx.set_ylabel("t_converged of converged rows [s]")
+    bx.set_title("time to converge and hold", fontsize=10)
+    bx.legend(fontsize=8)
+    cx.bar(x, tab["tau_p95"], color="C3")
+    cx.set_ylabel("p95 of max |tau| [N m]")
+    cx.set_title("peak torque", fontsize=10)
+    for a in (ax, bx, cx):
+        a.set_xticks(x, labels, fontsize=8, rotation=15)
+        a.grid(axis="y", alpha=0.3)
+    return fig
+
+
+# --- the paper's cases -----------------------------------------------------------------------
+
+
+def paper_definition(preset: str, dt: float, t_final: float, base=None) -> dict:
+    return {
+        "name": f"paper_{preset}",
+        "preset": preset,
+        "base": dict({"profile": "robust", "dist_joints": "active"}, **(base or {})),
+        "run": {"dt": dt, "t_final": t_final, "chunk_size": 4},
+        "axes": {"case": {"values": ["A", "B", "C"]}},
+    }
+
+
+def tune_preset(preset: str, run: dict, s: dict, work, progress: bool):
+    """ES on the preset's 3 cases (all rows train and check: they are the target)."""
+    d = load_definition(paper_definition(preset, run["dt"], run["t_final"]))
+    pool = T.Pool.draw(d, 0, d.seed)
+    space = T.make_space(d, PAPER_NAMES, None, pool)
+    st = T.Settings(**s)
+    ev = T.Evaluator(space, st.batch, d.run.n_steps)
+    ckpt = None if work is None else work / f"checkpoint_{preset}.pkl"
+    obj = T.Objective(d.run.t_final, None)
+    tr = T.run_method("es", space, pool, pool, ev, obj, st, checkpoint=ckpt, progress=progress)
+    return space, tr, pool
+
+
+def verify_preset(preset: str, run: dict, space, points: list, batch: int) -> list[pd.DataFrame]:
+    """The preset's 3 cases at the paper's step ``verify_dt`` for each of ``points``
+    (normalised points, or None: the defaults), in rollout calls of ``batch`` rows."""
+    d = load_definition(paper_definition(preset, run["verify_dt"], run["t_final"]))
+    pool = T.Pool.draw(d, 0, d.seed)
+    n = len(pool)
+    ev = T.Evaluator(space, batch, d.run.n_steps)
+    out = []
+    tuned = [z for z in points if z is not None]
+    mets = []
+    if any(z is None for z in points):
+        mets.append(ev.run(pool, np.arange(n)))
+    if tuned:
+        X = np.concatenate([np.repeat([list(space.values(z).values())], n, axis=0) for z in tuned])
+        met = ev.run(pool, np.tile(np.arange(n), len(tuned)), X)
+        mets += [{k: v[i * n : (i + 1) * n] for k, v in met.items()} for i in range(len(tuned))]
+    for met in mets:
+        df = pool.rows[["case"]].copy()
+        for k in ("t1", "t_converged", "max_abs_tau", "n_approach", "n_cycles"):
+            df[k] = met[k]
+        df["status"] = np.asarray(T.STATUSES)[met["status"]]
+        df["score"] = T.row_scores(met, T.Objective(d.run.t_final, 1e300))
+        df["paper_t1"] = [paper_case(preset, c)["meta"]["paper_t1"] for c in df["case"]]
+        out.append(df)
+    return out
+
+
+# --- the page --------------------------------------------------------------------------------
+
+
+def _p(x) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else (f"{x:.2g}" if x >= 1e-3 else f"{x:.1e}")
 
 
 def main(argv=None) -> dict:
     a = parser(__doc__).parse_args(argv)
     out = out_dir(a)
-    d = out / NAME
-    d.mkdir(exist_ok=True)
+    d_out = out / NAME
+    d_out.mkdir(exist_ok=True)
     s = settings(a.quick)
     clock = Timer()
+    machine = cpu()
+    work = None if a.quick else RESULTS / "analysis" / "tuning"
+    if a.out and not a.quick:
+        work = out / "_work" / "tuning"
+
+    # 1. Monte Carlo distribution
+    mc = s["mc"]
+    d = load_definition(mc["sweep"])
+    if s["mc_run"]:
+        d = d.with_run(**s["mc_run"])
     t = Timer()
-    res = tune("AAP1", "A", iters=s["iters"], batch=s["batch"], seed=0, progress=False)
-    t_tune = t()
+    res = T.tune(
+        d,
+        mc["names"],
+        methods=mc["methods"],
+        settings=T.Settings(**s["mc_settings"]),
+        held_out_rows=mc["held_out_rows"],
+        out=None if work is None else work / "mc",
+        progress=not a.quick,
+        command=f"pmlum tune sweeps/mc_aap1_robust.toml --tune {' '.join(mc['names'])} --method all",
+    )
+    t_mc = t()
+    tab = res["table"]
+    tab.to_csv(d_out / "comparison.csv", index=False)
+    space, traces = res["space"], res["traces"]
+    pd.concat([T.history_frame(space, tr) for tr in traces]).to_csv(d_out / "history.csv", index=False)
+    pd.concat([T.checks_frame(space, tr) for tr in traces]).to_csv(d_out / "checks.csv", index=False)
+    T.plot_progress(
+        space, traces, d_out / "progress.png", title=f"{d.name}: {len(res['pools']['train'])} training rows"
+    )
+    save(_comparison_figure(tab), d_out / "comparison.png")
     t = Timer()
-    cmp = compare(res, n_eval=s["n_eval"], t_final=s["t_final"], dt=s["dt"], grid_n=s["grid_n"])
-    t_cmp = t()
-    res.write(d)
-    grid = pd.DataFrame(cmp.attrs["grid"])
-    grid.to_csv(d / "grid.csv", index=False)
-    save(_figure(cmp), d / "comparison.png")
-    by = cmp.set_index("gains")
-    paper, tuned = by.loc["paper"], by.loc["tuned"]
-    gname = [g for g in cmp["gains"] if g.startswith("grid")][0]
-    grid_best = by.loc[gname]
-    o = res.options
-    show = cmp[
+    sens = sensitivity(res, s["slices"], s["grid"], s["slice_rows"])
+    t_sens = t()
+    sens.to_csv(d_out / "sensitivity.csv", index=False)
+    save(_sensitivity_figure(sens, res), d_out / "sensitivity.png")
+    es = traces[0]
+    info = dict(sweep="sweeps/mc_aap1_robust.toml", name=d.name, profile="robust", method="es", status="complete")
+    info.update(iterations=es.iterations, rollouts=es.rollouts, tau_max=es.tau_max)
+    (d_out / "mc_aap1_robust.toml").write_text(T.tuned_toml(res["values"]["es"], "robust", info))
+
+    # 2. the paper's cases
+    paper_rows, paper_traces = [], {}
+    t = Timer()
+    for preset in s["presets"]:
+        pw = None if work is None else work / "paper"
+        if pw is not None:
+            pw.mkdir(parents=True, exist_ok=True)
+        sp, tr, pool = tune_preset(preset, s["paper_run"], s["paper_settings"], pw, not a.quick)
+        batch = T.Settings(**s["paper_settings"]).batch
+        # every checked point re-scored at the paper's step; the best one (torque bound as in tuning) is kept
+        zs = [z for _, _, z in tr.checks]
+        base, *checked = verify_preset(preset, s["paper_run"], sp, [None] + zs, batch)
+        cost = [float((df["score"] + np.maximum(0, df["max_abs_tau"] / tr.tau_max - 1)).mean()) for df in checked]
+        pick = int(np.argmin(cost))
+        tuned, values = checked[pick], T.base_values(sp, zs[pick], pool)
+        paper_traces[preset] = (sp, tr, tr.checks[pick][0])
+        for (_, r0), (_, r1) in zip(base.iterrows(), tuned.iterrows()):
+            paper_rows.append(
+                dict(
+                    preset=preset,
+                    case=r0["case"],
+                    paper_t1=r0["paper_t1"],
+                    defaults_status=r0["status"],
+                    defaults_t_converged=r0["t_converged"],
+                    tuned_status=r1["status"],
+                    tuned_t1=r1["t1"],
+                    tuned_t_converged=r1["t_converged"],
+                    defaults_max_abs_tau=r0["max_abs_tau"],
+                    tuned_max_abs_tau=r1["max_abs_tau"],
+                )
+            )
+        pinfo = dict(preset=preset, cases="A, B, C (C: torque on the active joints)", profile="robust", method="es")
+        pinfo.update(status="complete", iterations=tr.iterations, rollouts=tr.rollouts, tuned_dt=s["paper_run"]["dt"])
+        pinfo.update(chosen_check=tr.checks[pick][0], verified_dt=s["paper_run"]["verify_dt"])
+        (d_out / f"paper_{preset}.toml").write_text(T.tuned_toml(values, "robust", pinfo))
+    t_paper = t()
+    ptab = pd.DataFrame(paper_rows)
+    ptab.to_csv(d_out / "paper_cases.csv", index=False)
+    _paper_progress(paper_traces, d_out / "paper_progress.png")
+
+    lines = _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper)
+    lines += footer(NAME, a.quick, clock())
+    (out / f"{NAME}.md").write_text("\n".join(lines))
+    print(f"wrote {out / (NAME + '.md')} and {d_out}/ in {clock():.0f} s")
+    return dict(result=res, table=tab, sensitivity=sens, paper=ptab, page=out / f"{NAME}.md")
+
+
+def _paper_progress(paper_traces, path):
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    fig, ax = plt.subplots(figsize=(7, 3.6), layout="constrained")
+    for i, (preset, (_, tr, chosen)) in enumerate(paper_traces.items()):
+        it, f, _ = zip(*tr.checks)
+        ax.plot(it, f, "o-", ms=3, color=f"C{i}", label=preset)
+        ax.plot(chosen, f[it.index(chosen)], "*", ms=12, color=f"C{i}", mec="k")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("objective at the mean (3 cases)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("ES on the paper's cases, per preset", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper) -> list[str]:
+    by = tab.set_index("setting")
+    d0, es = by.loc["defaults"], by.loc["es"]
+    space, traces = res["space"], res["traces"]
+    st = T.Settings(**s["mc_settings"])
+    n_train = len(res["pools"]["train"])
+    n_held = int(d0["n"])
+    tr_es = traces[0]
+    target1 = (es["success"] >= 0.985 or (es["t_ratio"] <= 0.7 and es["success"] >= d0["success"])) and (
+        es["tau_p95"] <= d0["tau_p95"]
+    )
+    sig = min(es["mcnemar_p"], es["wilcoxon_p"]) < 0.01
+    n_paper = int((ptab["tuned_status"] == "converged").sum())
+    n_paper0 = int((ptab["defaults_status"] == "converged").sum())
+    show = tab.assign(setting=[T.LABELS[x] for x in tab["setting"]])[
         [
-            "gains",
-            "P",
-            "D",
+            "setting",
             "n",
-            "success_rate",
-            "success_95ci",
-            "t_converged_median",
-            "t_converged_p95",
-            "t1_median",
-            "endpoint_error_median",
-            "max_abs_tau",
+            "converged",
+            "success",
+            "ci_lo",
+            "ci_hi",
+            "t_conv_median",
+            "t_conv_p95",
+            "tau_p95",
             "only_this",
-            "only_paper",
+            "only_defaults",
             "mcnemar_p",
+            "both",
+            "t_ratio",
+            "wilcoxon_p",
+            "rollouts",
+            "wall_s",
             "statuses",
         ]
     ]
+    vals = pd.DataFrame(
+        [
+            dict(option=k.name, unit=k.unit or "-", interval=f"[{k.lo:.3g}, {k.hi:.3g}]", defaults=k.start)
+            for k in space.knobs
+        ]
+    )
+    for tr in traces:
+        vals[T.LABELS[tr.method]] = [space.values(tr.best_z)[k] for k in space.names]
     lines = [
-        "# Tuning the stage-1 gains (AAP1 case A)",
+        "# Tuning the robust profile",
         "",
-        "`pmlum_jax.tuning.tune` minimises a smooth surrogate of the closed loop with optax Adam (stage-1 "
-        "settling ITSE + effort + the PL error after 8 steering cycles from ideal PVP starts; the loss, the "
-        "smoothing of the discrete events and the sampling of conditions are described in the module's "
-        "docstring and `pmlum tune --help`), starting from the paper's gains. `compare` then runs the paper's "
-        "gains, the best point of a shared (P, D) grid and the tuned gains on the same held-out conditions "
-        "with the real hybrid controller. This is what `pmlum tune --preset AAP1 --case A` does.",
+        "`pmlum tune SWEEP.toml --tune NAME ...` ([pmlum_jax/tuning.py](../pmlum_jax/tuning.py)) tunes any continuous "
+        "controller option of the declarations (`pmlum_jax/params.py`) within an interval inside its declared range, "
+        "from the sweep file's `[base]` (here the `robust` profile), on the sweep's own conditions: training, "
+        "validation and held-out rows are drawn from the file's axes with the seeds seed + 1, + 2 and + 3. What "
+        "is judged is the real hybrid closed loop (`rollout_batch`, the file's dt and horizon). Each row scores "
+        "`t_converged / t_final` if it converges and holds, `w_fail + grade` (3 + 0 for timeout, 0.25 "
+        "steering_failed, 0.5 not_switched, 1 diverged) if not, plus `max(0, max_abs_tau / tau_max - 1)` "
+        "(tau_max: the user's bound, `--tau-max`; by default the start's p95 of max_abs_tau on the validation rows); "
+        "the objective is the mean score. Converging comes first (a failure costs at least three times the "
+        "slowest success), then speed.",
         "",
-        f"Settings: {s['iters']} Adam iterations on {s['batch']} training conditions (seed 0), {s['n_eval']} "
-        f"held-out conditions (seed [0, 1]), a {s['grid_n']} x {s['grid_n']} grid, comparison horizon "
-        f"{s['t_final']:g} s at dt = {s['dt']:g} s, controller = literal method with sb_margin = {o['sb_margin']} "
-        f"and link_m_feedback = {o['link_m_feedback']} (eta = {o['eta']}), success tolerance 1e-3 rad and "
-        f"rad/s held to the horizon. Tuning took {t_tune:.0f} s (compile included), the comparison {t_cmp:.0f} s.",
+        "**The estimator.** The score jumps across the controller's events (S_a, the switch, cycle starts, the "
+        "hold), so the pathwise derivative of a rollout is zero or meaningless. The tuner descends the Gaussian "
+        "smoothing F_s(z) = E f(z + s eps) in a normalised space z (a logistic map onto each option's interval, on "
+        "log x for positive options), with the antithetic estimate sum_j (f(z + s eps_j) - f(z - s eps_j)) eps_j "
+        "/ (2 s P) and Adam (optax). Common random numbers: the 2 P candidates of an iteration run on the same "
+        "training rows, all in one `rollout_batch` call of a fixed shape, so a run compiles once. The test suite "
+        "checks the estimator against central differences of a smoothed step function known in closed form. "
+        "CMA-ES (`cma`, population 2 P on the same rows) and random search (2 P uniform candidates per "
+        "iteration, the best by its score kept) run through the same driver at the same budget; every "
+        f"{st.check_every} iterations each method's current point is scored on the validation rows, and its "
+        "output is its best checked point. The held-out rows are seen only by the final comparison. The "
+        "previous tuner (a smooth surrogate of stage 1 and idealised cycles of the literal method, stage-1 "
+        "gains only; 26 of 64 held-out conditions against the paper gains' 24, McNemar p = 0.69, at 14 times "
+        "the peak torque) is gone: it was not re-run on these rows.",
         "",
-        "## Result",
+        "## Monte Carlo distribution (sweeps/mc_aap1_robust.toml)",
         "",
-        f"- Loss {fmt(res.history[0])} -> {fmt(res.final_loss)}; P {fmt(res.initial['P'][0])} -> "
-        f"{fmt(res.params['P'][0])}, D {fmt(res.initial['D'][0])} -> {fmt(res.params['D'][0])}.",
-        f"- Converged on the held-out conditions: paper {int(round(paper['success_rate'] * paper['n']))} / "
-        f"{int(paper['n'])}, grid best (P {grid_best['P']}, D {grid_best['D']}) "
-        f"{int(round(grid_best['success_rate'] * grid_best['n']))} / {int(grid_best['n'])}, tuned "
-        f"{int(round(tuned['success_rate'] * tuned['n']))} / {int(tuned['n'])}.",
-        f"- Paired against the paper's gains on the same conditions: the tuned gains bring in "
-        f"{int(tuned['only_this'])} conditions the paper's miss and lose {int(tuned['only_paper'])} "
-        f"(exact McNemar p = {fmt(tuned['mcnemar_p'])}); the grid point {int(grid_best['only_this'])} / "
-        f"{int(grid_best['only_paper'])} (p = {fmt(grid_best['mcnemar_p'])}).",
-        f"- Median t1 {fmt(paper['t1_median'])} s (paper) -> {fmt(tuned['t1_median'])} s (tuned); largest "
-        f"|tau| {fmt(paper['max_abs_tau'])} -> {fmt(tuned['max_abs_tau'])} N m (grid best "
-        f"{fmt(grid_best['max_abs_tau'])}).",
-        "- Statuses: " + "; ".join(f"{g}: {st}" for g, st in zip(cmp["gains"], cmp["statuses"])) + ".",
+        f"Tuned: {', '.join(f'`{n}`' for n in space.names)} (P, D shared by both active links). {st.iters} "
+        f"iterations, each {st.rows} training rows (from a pool of {n_train}) x {2 * st.pairs} candidates = one "
+        f"batch of {st.batch} rollouts of {res['definition'].run.t_final:g} s at dt = {res['definition'].run.dt:g} s; "
+        f"s = {st.sigma:g}, Adam step {st.lr:g}; validation {st.check_rows} rows every {st.check_every} iterations; "
+        f"held out: {n_held} rows. Torque bound tau_max = {fmt(tr_es.tau_max)} N m (the defaults' p95 on the "
+        f"validation rows). Tuning wall time (compile included), this machine: ES {fmt(by.loc['es', 'wall_s'])} s"
+        + "".join(f", {T.LABELS[m]} {fmt(by.loc[m, 'wall_s'])} s" for m in by.index if m not in ("defaults", "es"))
+        + f"; the sensitivity map {fmt(t_sens)} s more. CPU: {machine['model']}, "
+        f"{machine['cores']} cores, shared with other work while this ran.",
         "",
-        (
-            f"The tuned gains converge on {int(round(tuned['success_rate'] * tuned['n']))} held-out conditions, the "
-            f"grid's best point on {int(round(grid_best['success_rate'] * grid_best['n']))} and the paper's gains on "
-            f"{int(round(paper['success_rate'] * paper['n']))} (paired against the paper's: p = "
-            f"{fmt(tuned['mcnemar_p'])} and {fmt(grid_best['mcnemar_p'])}); the tuned gains' peak torque is "
-            f"{fmt(tuned['max_abs_tau'] / max(paper['max_abs_tau'], 1e-12))} times the paper's."
-            if tuned["success_rate"] > grid_best["success_rate"]
-            else "The surrogate's optimum is not the real controller's best here: the grid's best point (chosen on the "
-            f"training conditions with the real rollout) converges on "
-            f"{int(round(grid_best['success_rate'] * grid_best['n']))} held-out conditions, the tuned gains on "
-            f"{int(round(tuned['success_rate'] * tuned['n']))}, with "
-            f"{fmt(grid_best['max_abs_tau'] / max(tuned['max_abs_tau'], 1e-12))} times the tuned gains' peak torque."
+        f"- **Defaults** (robust profile): {int(d0['converged'])} / {n_held} converge ({100 * d0['success']:.1f} %, "
+        f"[{100 * d0['ci_lo']:.1f}, {100 * d0['ci_hi']:.1f}] %), t_converged median {fmt(d0['t_conv_median'])} s, "
+        f"p95 {fmt(d0['t_conv_p95'])} s, p95 of max |tau| {fmt(d0['tau_p95'])} N m.",
+        f"- **ES**: {int(es['converged'])} / {n_held} ({100 * es['success']:.1f} %, [{100 * es['ci_lo']:.1f}, "
+        f"{100 * es['ci_hi']:.1f}] %), McNemar against the defaults: {int(es['only_this'])} rows gained, "
+        f"{int(es['only_defaults'])} lost, p = {_p(es['mcnemar_p'])}; t_converged median {fmt(es['t_conv_median'])} s, "
+        f"p95 {fmt(es['t_conv_p95'])} s; on the {int(es['both'])} rows both converge the median ratio is "
+        f"{fmt(es['t_ratio'])} (Wilcoxon p = {_p(es['wilcoxon_p'])}); p95 of max |tau| {fmt(es['tau_p95'])} N m.",
+    ]
+    for m in by.index:
+        if m in ("defaults", "es"):
+            continue
+        r = by.loc[m]
+        lines.append(
+            f"- **{T.LABELS[m]}**: {int(r['converged'])} / {n_held} ({100 * r['success']:.1f} %), McNemar p = "
+            f"{_p(r['mcnemar_p'])} ({int(r['only_this'])} gained, {int(r['only_defaults'])} lost); t_converged median "
+            f"{fmt(r['t_conv_median'])} s (ratio {fmt(r['t_ratio'])}, Wilcoxon p = {_p(r['wilcoxon_p'])}); p95 max "
+            f"|tau| {fmt(r['tau_p95'])} N m."
         )
-        + " "
-        + (
-            "Under every setting most failures are runs still steering at the horizon (timeout): with the stop "
-            "rule steering goes on until the PL is at rest within 1e-6 rad and rad/s. "
-            if _mostly_timeout(cmp)
-            else ""
+    others = [m for m in by.index if m not in ("defaults", "es")]
+    beat = all(
+        es["success"] >= by.loc[m, "success"] or es["t_conv_median"] <= by.loc[m, "t_conv_median"] for m in others
+    )
+    lines += [
+        "",
+        "Against the targets: (1) success >= 98.5 % or median t_converged <= 0.7 x the defaults' with success "
+        "kept, p95 torque not above the defaults', significant at p < 0.01: "
+        f"**{'met' if target1 and sig else 'not met'}** "
+        f"(success {100 * es['success']:.1f} %, median ratio {fmt(es['t_ratio'])}, torque p95 "
+        f"{fmt(es['tau_p95'])} against {fmt(d0['tau_p95'])} N m, p = {_p(min(es['mcnemar_p'], es['wilcoxon_p']))}). "
+        f"(3) ES against CMA-ES and random search at equal budget: "
+        + "; ".join(
+            f"{T.LABELS[m]} {100 * by.loc[m, 'success']:.1f} % and {fmt(by.loc[m, 't_conv_median'])} s" for m in others
         )
-        + "One seed, one case: no general claim. The loss does not see the PL state that stage 1 leaves, "
-        "which decides whether S_b is ever entered (`not_switched`); the robust profile's approach cycles "
-        "(not used here) address that failure directly ([Monte Carlo](monte_carlo.md)).",
+        + f", ES {100 * es['success']:.1f} % and {fmt(es['t_conv_median'])} s: "
+        + ("ES at least matches them on one of the two" if beat else "**ES does not match them**")
+        + " (on success, "
+        + ", ".join(f"ES vs {T.LABELS[m]}: {_mcnemar_between(res, 'es', m)}" for m in others)
+        + f"). (4) 100 iterations over {n_train} training rows: ES took {fmt(by.loc['es', 'wall_s'])} s "
+        f"({'within' if by.loc['es', 'wall_s'] <= 600 else 'over'} the 10 minutes).",
         "",
-        "![comparison](tuning/comparison.png)",
-        "",
-        "![loss and parameters per iteration](tuning/loss.png)",
-        "",
-        "## Comparison table",
+        "![comparison of the methods on the held-out rows](tuning/comparison.png)",
         "",
         md(show, ".4g"),
         "",
-        "The caption `pmlum tune` writes with it:",
+        "The parameters each method found (the defaults: the robust profile, case A's gains):",
         "",
-        comparison_markdown(res).split("\n\n")[0],
+        md(vals, ".4g"),
         "",
-        "## The grid (training conditions)",
+        "![objective and parameters per iteration](tuning/progress.png)",
         "",
-        md(grid[["P", "D", "success_rate", "t_converged_median", "t1_median", "t1_reached", "max_abs_tau"]], ".4g"),
+        "The thin lines are each iteration's objective on its training minibatch (ES, CMA-ES: the mean over "
+        "the candidates, i.e. the smoothed objective around the mean; random search: its best candidate); "
+        "the dots are the validation checks, which choose each method's output (marked on the parameter panels; "
+        "the dotted line is the start).",
         "",
-        "Files: [tuned.toml](tuning/tuned.toml) (read by `pmlum simulate --params`), "
-        "[comparison.csv](tuning/comparison.csv), [grid.csv](tuning/grid.csv).",
+        "### Where the defaults sit: held-out success over 2-D slices",
+        "",
+        f"Each panel varies two options over their intervals ({s['grid']} x {s['grid']} points) with the others at "
+        f"the ES result, on the first {s['slice_rows']} held-out rows per point (so a point's success has a "
+        f"Wilson interval of about +-{100 * 1.96 * math.sqrt(0.25 / max(s['slice_rows'], 1)):.0f} % at 50 %; "
+        "differences of a few percent are noise, only the full held-out comparison above decides).",
+        "",
+        "![sensitivity](tuning/sensitivity.png)",
+        "",
+        _ridge_text(sens),
+        "",
+        "## The paper's 12 cases",
+        "",
+        f"Per preset, ES on its three cases (case C's torque on the active joints, where the observer can cancel "
+        f"it) over {', '.join(f'`{n}`' for n in PAPER_NAMES)}, at dt = {s['paper_run']['dt']:g} s and the "
+        f"paper's horizon {s['paper_run']['t_final']:g} s ({T.Settings(**s['paper_settings']).iters} iterations of "
+        f"{T.Settings(**s['paper_settings']).batch} rollouts); the three cases are the target, so there are no "
+        f"held-out rows here. A result tuned at the coarser step need not hold at the paper's: so every point "
+        f"the run checked (every {T.Settings(**s['paper_settings']).check_every} iterations, the start included) "
+        f"is re-run at the paper's step, dt = {s['paper_run']['verify_dt']:g} s, for "
+        f"{s['paper_run']['t_final']:g} s, and the one with the lowest objective there is kept (the star in the "
+        f"figure; `chosen_check` in its file). The defaults run at the same step. Wall time {fmt(t_paper)} s for "
+        "all presets.",
+        "",
+        f"**Target 2: {n_paper} of {len(ptab)} converge and hold within {s['paper_run']['t_final']:g} s with the "
+        f"tuned parameters ({'met' if n_paper == len(ptab) else 'not met'}); {n_paper0} with the defaults.**",
+        "",
+        md(ptab, ".4g"),
+        "",
+        "The values per preset (the defaults: the robust profile):",
+        "",
+        md(_paper_values(paper_traces), ".4g"),
+        "",
+        "![paper-case tuning](tuning/paper_progress.png)",
+        "",
+        "## Files",
+        "",
+        "- [tuning/mc_aap1_robust.toml](tuning/mc_aap1_robust.toml): the ES result on the Monte Carlo distribution "
+        "(`pmlum sweep sweeps/mc_aap1_robust.toml --params docs/tuning/mc_aap1_robust.toml`).",
+        "- "
+        + ", ".join(f"[tuning/paper_{p}.toml](tuning/paper_{p}.toml)" for p in ptab["preset"].unique())
+        + ": per preset, for `pmlum simulate --preset P --case C --dist-joints active --params FILE`.",
+        "- [comparison.csv](tuning/comparison.csv), [history.csv](tuning/history.csv), "
+        "[checks.csv](tuning/checks.csv), [sensitivity.csv](tuning/sensitivity.csv), "
+        "[paper_cases.csv](tuning/paper_cases.csv).",
+        "",
+        f"Machine: {machine_line(machine)}. Monte Carlo study wall time {fmt(t_mc)} s (with resumed "
+        "checkpoints this is the comparison only).",
     ]
-    lines += footer(NAME, a.quick, clock())
-    (out / f"{NAME}.md").write_text("\n".join(lines))
-    print(f"wrote {out / (NAME + '.md')} and {d}/ in {clock():.0f} s")
-    return dict(result=res, comparison=cmp, grid=grid, page=out / f"{NAME}.md")
+    return lines
+
+
+def _paper_values(paper_traces) -> pd.DataFrame:
+    rows = []
+    for preset, (sp, tr, chosen) in paper_traces.items():
+        z = [z for it, _, z in tr.checks if it == chosen][0]
+        rows.append(dict(preset=preset, chosen_check=chosen, **sp.values(z)))
+    sp = next(iter(paper_traces.values()))[0]
+    rows.append(dict(preset="defaults", **sp.values(sp.z0)))
+    return pd.DataFrame(rows)
+
+
+def _mcnemar_between(res, a: str, b: str) -> str:
+    m = res["metrics"]
+    s = T.summary(m[a], m[b])
+    return f"+{s['only_this']} / -{s['only_defaults']}, p = {_p(s['mcnemar_p'])}"
+
+
+def _ridge_text(sens: pd.DataFrame) -> str:
+    parts = []
+    for name, s in sens.groupby("slice", sort=False):
+        good = (s["success"] >= s["success"].max() - 0.05).mean()
+        parts.append(
+            f"{name}: success {100 * s['success'].min():.0f}-{100 * s['success'].max():.0f} % over the panel, "
+            f"{100 * good:.0f} % of its points within 5 points of the best"
+        )
+    return "Over each slice: " + "; ".join(parts) + "."
 
 
 if __name__ == "__main__":

@@ -124,8 +124,12 @@ class Space:
         return np.stack([k.x(Z[:, j]) for j, k in enumerate(self.knobs)], axis=1)
 
     def values(self, z) -> dict:
-        """``{name: value}`` of one point ``z``."""
-        return {k.name: float(v) for k, v in zip(self.knobs, self.x(z)[0])}
+        """``{name: value}`` of one point ``z``, in 6 significant digits (the start exactly),
+        as ``tuned.toml`` writes them and :func:`compare` runs them."""
+        out = {}
+        for k, v in zip(self.knobs, self.x(z)[0]):
+            out[k.name] = k.start if abs(v - k.start) <= 1e-9 * abs(k.start) else float(f"{v:.6g}")
+        return out
 
 
 def _knob_target(name: str, m: int):
@@ -547,9 +551,9 @@ def run_method(
             rng = np.random.default_rng([s.seed, METHODS.index(name), it])
             Z = method.ask(rng)
             F = ev.candidates(train, _rows_of(it, s.rows, len(train), s.seed), Z, obj)
+            trace.path.append(np.array(method.center()))
             if name == "random" and F.min() < method.best_f:
                 method.best_f, method.best = float(F.min()), np.array(Z[int(np.argmin(F))])
-            trace.path.append(np.array(method.center()))
             trace.objective.append(method.tell(F))
             if (it + 1) % s.check_every == 0 or it + 1 == s.iters:
                 check(method.center(), it + 1)
@@ -614,11 +618,12 @@ def summary(met: dict, ref: dict | None = None) -> dict:
 
 def compare(ev: Evaluator, held: Pool, settings: dict) -> tuple[pd.DataFrame, dict]:
     """Each setting (``{label: z or None}``, None: the rows' own parameters, i.e. the
-    defaults, which must come first) on every held-out row; returns the table and the metrics."""
+    defaults, which must come first) on every held-out row, with the values of
+    :meth:`Space.values` (those ``tuned.toml`` holds); returns the table and the metrics."""
     mets, rows = {}, []
     ref = None
     for label, z in settings.items():
-        X = None if z is None else np.repeat(ev.space.x(z), len(held), axis=0)
+        X = None if z is None else np.repeat([list(ev.space.values(z).values())], len(held), axis=0)
         mets[label] = met = ev.run(held, np.arange(len(held)), X)
         rows.append(dict(setting=label, **summary(met, ref)))
         ref = met if ref is None else ref
