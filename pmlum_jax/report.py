@@ -137,6 +137,15 @@ def endpoint_error_cause(df: pd.DataFrame, axes=None) -> dict | None:
     return dict(axis=name, n=int(len(e)), r=float(np.corrcoef(err, e)[0, 1]), per_unit=per_unit, max=float(err.max()))
 
 
+def _r(r: float) -> str:
+    """A correlation with enough decimals (5 to 9) not to round up to 1 unless it is 1."""
+    for d in range(5, 10):
+        text = f"{r:.{d}f}"
+        if float(text) < 1 or r >= 1:
+            break
+    return text
+
+
 def endpoint_error_sentence(cause: dict | None) -> str:
     """The report's sentence on :func:`endpoint_error_cause` ('' when there is nothing to say)."""
     if not cause:
@@ -144,7 +153,7 @@ def endpoint_error_sentence(cause: dict | None) -> str:
     a, r = cause["axis"], cause["r"]
     s = (
         f"Among the {cause['n']} converged rows, final_endpoint_error correlates with |{a}| at "
-        f"r = {r:.5f} (median {_fmt(cause['per_unit'])} m per unit of |{a}|; largest error "
+        f"r = {_r(r)} (median {_fmt(cause['per_unit'])} m per unit of |{a}|; largest error "
         f"{_fmt(cause['max'])} m)."
     )
     if r >= 0.9:
@@ -292,11 +301,11 @@ def plot_ecdfs(df: pd.DataFrame, axes=None):
     a2.set_title("final endpoint error", fontsize=10)
     if cause:
         a2.set_title(
-            f"final endpoint error\nconverged rows: r(error, |{cause['axis']}|) = {cause['r']:.5f}", fontsize=9
+            f"final endpoint error\nconverged rows: r(error, |{cause['axis']}|) = {_r(cause['r'])}", fontsize=9
         )
         note = (
             f"Endpoint error of the converged rows: {_fmt(cause['per_unit'])} m per unit of |{cause['axis']}| "
-            f"(up to {_fmt(cause['max'])} m), r = {cause['r']:.5f}"
+            f"(up to {_fmt(cause['max'])} m), r = {_r(cause['r'])}"
             + (
                 ": the model error's effect on the forward kinematics (the plant's link lengths against the "
                 "controller's nominal model), not a miss; success is judged on the joints."

@@ -245,7 +245,7 @@ def test_grid_and_switch_axes_are_drawn_as_categories():
 
 
 def test_endpoint_error_cause_is_stated_where_model_error_is_an_axis(tmp_path):
-    from pmlum_jax.report import endpoint_error_cause
+    from pmlum_jax.report import _r, endpoint_error_cause, report_markdown
 
     df = grid_frame()
     c = endpoint_error_cause(df, ["model_error"])
@@ -254,17 +254,18 @@ def test_endpoint_error_cause_is_stated_where_model_error_is_an_axis(tmp_path):
     assert c["max"] == pytest.approx(df.loc[df["status"] == "converged", "final_endpoint_error"].max())
     paths = robustness_report(df, ["q0_3", "sb_margin", "model_error"], tmp_path / "r")
     md = paths["report.md"].read_text()
-    assert f"r = {c['r']:.5f}" in md and "forward kinematics" in md
+    assert f"r = {_r(c['r'])}" in md and "forward kinematics" in md
+    assert _r(0.9999951) == "0.999995" and _r(1.0) == "1.00000" and _r(0.99786) == "0.99786"
     fig = plot_ecdfs(df, ["model_error"])
     texts = " ".join(t.get_text() for t in _titles(fig))
-    assert f"{c['r']:.5f}" in texts and "forward kinematics" in texts
+    assert f"{_r(c['r'])}" in texts and "forward kinematics" in texts
     _inside(fig, _titles(fig))
     # no model error axis (or only 'dist'): no claim
     assert endpoint_error_cause(df, ["q0_3"]) is None
-    assert "forward kinematics" not in (robustness_report(df, ["q0_3"], tmp_path / "s")["report.md"]).read_text()
+    assert "forward kinematics" not in report_markdown(df, ["q0_3"])
     # an error the model error does not explain: the correlation, without the claim
     noisy = df.assign(final_endpoint_error=np.random.default_rng(1).uniform(0, 0.1, len(df)))
-    md = robustness_report(noisy, ["model_error"], tmp_path / "t")["report.md"].read_text()
+    md = report_markdown(noisy, ["model_error"])
     assert "correlates with |model_error|" in md and "forward kinematics" not in md
 
 
