@@ -123,6 +123,10 @@ def test_an_unfinished_sweep_still_loads_and_reports(done, copy, capsys):
     (copy / "manifest.json").write_text(json.dumps(dict(manifest, status="interrupted", rows_done=6)))
     df, _ = load_results(copy)
     pd.testing.assert_frame_equal(df, done[2].iloc[:6])
+    (copy / "manifest.json").write_text(json.dumps(manifest))  # a missing chunk of a sweep called complete
+    with pytest.raises(UserError, match="chunk_000001.parquet is missing .1 of 2 chunks., though .* complete"):
+        load_results(copy)
+    (copy / "manifest.json").write_text(json.dumps(dict(manifest, status="interrupted", rows_done=6)))
     assert main(["report", str(copy)]) == 0
     assert capsys.readouterr().err.startswith("pmlum: warning: incomplete: 6 of 12 rows (sweep status 'interrupted')")
 
@@ -186,7 +190,7 @@ def test_a_sweep_larger_than_memory_is_refused_before_building_rows(tmp_path, ca
     big = tmp_path / "big.toml"
     big.write_text(TOML.format(lo=-0.05).replace("samples = 12", "samples = 1000000000"))
     t0 = time.perf_counter()
-    with pytest.raises(UserError, match=r"'run.samples' makes 1,000,000,000 rows, about .* GB") as e:
+    with pytest.raises(UserError, match=r"'run.samples' makes 1,000,000,000 rows, about 592 GB") as e:
         load_definition(str(big))
     assert time.perf_counter() - t0 < 1 and "--max-memory" in str(e.value)
     assert main(["sweep", str(big), "--dry-run"]) == 2

@@ -369,6 +369,10 @@ def sweep_bytes(n_rows: int, n_axes: int, n_links: int, model_error: bool = Fals
     return n_rows * per_row
 
 
+def _gb(n: float) -> str:
+    return f"{n / 1e12:.3g} TB" if n >= 1e12 else f"{n / 1e9:.3g} GB"
+
+
 def _check_size(raw, samples, max_bytes, fail):
     n_rows, key = estimate_rows(raw, samples)
     n_links = max([len(a) for a in PRESETS.values()] + [len(raw.get("arm", {}).get("m", []))])
@@ -378,8 +382,8 @@ def _check_size(raw, samples, max_bytes, fail):
     if limit is not None and need > limit:
         fail(
             key,
-            f"makes {n_rows:,} rows, about {need / 1e9:.3g} GB for their table and results, more than the "
-            f"{limit / 1e9:.3g} GB {'available on this machine' if max_bytes is None else 'allowed'}; "
+            f"makes {n_rows:,} rows, about {_gb(need)} for their table and results, more than the "
+            f"{_gb(limit)} {'available on this machine' if max_bytes is None else 'allowed'}; "
             f"make fewer rows or split the sweep (--max-memory GB sets another bound)",
         )
 

@@ -469,8 +469,9 @@ def load_results(path) -> tuple[pd.DataFrame, dict]:
     The rows are checked first: every chunk file must hold exactly the rows its manifest's
     definition assigns to it and record that definition's hash, and no row id may appear twice
     (a folder whose manifest holds no definition is checked for duplicates only). Chunks may be
-    missing (an unfinished sweep: ``pmlum report`` says so); anything else is refused with a
-    one-line :class:`~pmlum_jax.errors.UserError`.
+    missing from an unfinished sweep (``pmlum report`` says so), not from one its manifest
+    calls complete; anything else is refused with a one-line
+    :class:`~pmlum_jax.errors.UserError`.
     """
     path = Path(path)
     manifest_path = path / "manifest.json"
@@ -499,6 +500,12 @@ def _load(path: Path, manifest: dict, d, chunks) -> tuple[pd.DataFrame, dict]:
     frames = {i: pd.read_parquet(f) for i, f in files.items()}
     if d is not None:
         _check_chunks(path, d, chunks, ids_of=lambda f: frames[int(f.stem[6:])]["row"].to_numpy())
+        missing = [i for i in range(len(chunks)) if i not in files]
+        if missing and manifest.get("status") == "complete":
+            raise UserError(
+                f"{_chunk_path(path, missing[0])} is missing ({len(missing)} of {len(chunks)} chunks), though "
+                f"{path / 'manifest.json'} says the sweep is complete; re-run the sweep command to compute them again"
+            )
     df = pd.concat([frames[i] for i in sorted(frames)], ignore_index=True)
     if "row" in df:
         dup = df["row"].duplicated(keep=False)
