@@ -32,24 +32,38 @@ def _success(df: pd.DataFrame) -> np.ndarray:
     return df["status"].astype(str).eq(SUCCESS).to_numpy()
 
 
+def _is_text(col: pd.Series) -> bool:
+    return not (pd.api.types.is_numeric_dtype(col) or pd.api.types.is_bool_dtype(col))
+
+
+def _binned(df: pd.DataFrame, axis: str, bins: int) -> bool:
+    """Whether :func:`success_by_axis` bins ``axis`` (numbers with more than ``bins`` values)."""
+    return not _is_text(df[axis]) and df[axis].nunique() > bins
+
+
 def success_by_axis(df: pd.DataFrame, axis: str, bins: int = 10) -> pd.DataFrame:
     """Success rate against one sweep axis.
 
     Exact axis values when the axis has at most ``bins`` distinct values, else ``bins``
     equal-width bins between its minimum and maximum (the ``axis`` column then holds the bin
     centres; empty bins are kept with ``n = 0`` and NaN rate). Rows whose axis value is NaN
-    are left out. **Returns** columns ``[axis, n, successes, rate, lo, hi]`` (Wilson 95 %).
+    are left out. A text axis (``preset``, ``case``, ``profile``) is never binned: one row per
+    value, sorted. **Returns** columns ``[axis, n, successes, rate, lo, hi]`` (Wilson 95 %).
     """
     if bins < 1:
         raise ValueError(f"'bins' must be at least 1, got {bins}")
     if axis not in df.columns:
         raise ValueError(f"sweep axis '{axis}' is not a column of the results")
-    x = df[axis].to_numpy(dtype=float)
     ok = _success(df)
-    keep = np.isfinite(x)
-    x, ok = x[keep], ok[keep]
+    if _is_text(df[axis]):
+        keep = df[axis].notna().to_numpy()
+        x, ok = df[axis].astype(str).to_numpy()[keep], ok[keep]
+    else:
+        x = df[axis].to_numpy(dtype=float)
+        keep = np.isfinite(x)
+        x, ok = x[keep], ok[keep]
     values = np.unique(x)
-    if len(values) <= bins:
+    if _is_text(df[axis]) or len(values) <= bins:
         centres, idx = values, np.searchsorted(values, x)
     else:
         edges = np.linspace(values[0], values[-1], bins + 1)
@@ -204,6 +218,9 @@ def _ci_ylim(tables) -> tuple[float, float]:
 def category_labels(name: str, values) -> list[str]:
     """Tick labels of the values of an axis drawn as categories: ``off``/``on`` for a switch,
     else the values in up to 4 significant digits."""
+    values = list(values)
+    if any(isinstance(v, str) for v in values):
+        return [str(v) for v in values]
     if axis_unit(name) == "0/1" and set(np.asarray(values, float)) <= {0.0, 1.0}:
         return ["on" if v else "off" for v in np.asarray(values, float)]
     return [f"{float(v):.4g}" for v in values]
@@ -235,7 +252,7 @@ def plot_success_by_axis(df: pd.DataFrame, axes, bins: int = 10):
         _no_data(panels[0, 0], "no sweep axes")
     for a, name in zip(panels.flat, axes):
         t = tables[name]
-        binned = bool(len(t)) and df[name].nunique() > bins
+        binned = bool(len(t)) and _binned(df, name, bins)
         a.set_title(f"success vs {name}" + (f" ({bins} bins)" if binned else ""), fontsize=10)
         unit = axis_unit(name)
         a.set_xlabel(f"{name} [{unit}]" if unit else name)
@@ -417,7 +434,7 @@ def report_markdown(df: pd.DataFrame, axes, bins: int = 10, images=(), incomplet
     ]
     for a in axes:
         t = success_by_axis(df, a, bins)
-        note = f" ({bins} equal-width bins, centres shown)" if df[a].nunique() > bins else ""
+        note = f" ({bins} equal-width bins, centres shown)" if _binned(df, a, bins) else ""
         md += [f"### {a}{note}", "", _md_table(t), ""]
     if images:
         md += ["## Figures", ""] + [f"![{title}]({name})" for title, name in images] + [""]

@@ -14,6 +14,7 @@ from pmlum_jax.report import (
     plot_ecdfs,
     plot_status,
     plot_success_by_axis,
+    report_markdown,
     robustness_report,
     status_counts,
     success_by_axis,
@@ -242,10 +243,17 @@ def test_grid_and_switch_axes_are_drawn_as_categories():
     assert any(line.get_linestyle() == "-" for line in cont.lines)  # the binned angle: a line
     assert not any(t.get_text() in ("0.3", "0.5") for t in cont.get_xticklabels())
     _inside(fig, _titles(fig))
+    # a text axis (profile, preset, case) is a category too, and never binned
+    df["profile"] = np.where(df["link_m_feedback"] > 0, "robust", "paper")
+    t = success_by_axis(df, "profile", bins=1)
+    assert t["profile"].tolist() == ["paper", "robust"] and t["n"].sum() == len(df)
+    fig = plot_success_by_axis(df, ["profile"], bins=1)
+    assert [x.get_text() for x in fig.axes[0].get_xticklabels()] == ["paper", "robust"]
+    assert "### profile\n" in report_markdown(df, ["profile"], bins=1)
 
 
 def test_endpoint_error_cause_is_stated_where_model_error_is_an_axis(tmp_path):
-    from pmlum_jax.report import _r, endpoint_error_cause, report_markdown
+    from pmlum_jax.report import _r, endpoint_error_cause
 
     df = grid_frame()
     c = endpoint_error_cause(df, ["model_error"])
