@@ -1,4 +1,7 @@
-"""``pmlum sweep``: run a sweep definition (TOML) into a result folder, or ``--dry-run`` it."""
+"""``pmlum sweep``: run a sweep definition (TOML) into a result folder, or ``--dry-run`` it.
+
+The folder is locked while the sweep writes to it (a second sweep there stops at once), and a
+sweep larger than the memory available (``--max-memory``) is refused before any row is built."""
 
 from __future__ import annotations
 
@@ -15,11 +18,20 @@ def register(sub):
     p = sub.add_parser("sweep", help="run a sweep definition (TOML) into a result folder")
     p.add_argument("file", help="sweep definition, e.g. sweeps/mc_aap1.toml")
     p.add_argument("--out", help="result folder (default results/<name>)")
-    p.add_argument("--dry-run", action="store_true", help="print rows, chunking and a time estimate")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print rows, chunking and a time estimate (from this machine's record of the sweep's compiled shapes, "
+        "or a short timing of each)",
+    )
     p.add_argument("--chunk-size", type=int, help="rows per compiled call (default from the file)")
     p.add_argument("--executor", default="local", choices=("local", "dask"))
     p.add_argument("--scheduler", help="address of a dask.distributed scheduler (implies --executor dask)")
-    p.add_argument("--overwrite", action="store_true", help="replace results of a different definition")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace results of a different definition (or of chunks that are not this definition's)",
+    )
     p.add_argument(
         "--params", help="TOML file whose [base] table overrides the definition's (e.g. tuned.toml from 'pmlum tune')"
     )
