@@ -228,7 +228,7 @@ def _garbage_server():
 
 
 def test_dask_scheduler_that_does_not_answer_is_one_line(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(sweep_run, "DASK_CONNECT_TIMEOUT", 2.0)
+    monkeypatch.setattr(sweep_run, "DASK_CONNECT_TIMEOUT", 1.0)
     path = sweep_file(tmp_path)
     srv = _garbage_server()
     closed = socket.socket()
