@@ -1,5 +1,14 @@
+import os
+import tempfile
+from pathlib import Path
+
 import jax
 import pytest
+
+# the sweeps of the tests record their timings apart from the user's (pmlum_jax/sweep/timing.py)
+os.environ.setdefault(
+    "PMLUM_JAX_TIMINGS", str(Path(tempfile.gettempdir()) / f"pmlum_jax-test-timings-{os.getuid()}.json")
+)
 
 jax.config.update("jax_enable_x64", True)
 
