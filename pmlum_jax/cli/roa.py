@@ -25,7 +25,7 @@ from ..roa import (
     summarize_roa,
     velocity_grid,
 )
-from .options import add_control_options, control_from_args
+from .options import add_control_options, control_from_args, horizon_steps
 
 _SKIP = ("P", "D", "eta1", "eta2")  # the maps keep the preset's gains; its --eta takes pairs
 
@@ -158,7 +158,6 @@ def _check_args(a) -> float:
 
     from ..errors import UserError
     from ..params import BY_NAME, check_values
-    from ..simulation import n_steps_for
 
     if a.preset.upper() not in PAPER:
         raise UserError(f"unknown preset '{a.preset}'; accepted: {', '.join(PAPER)}")
@@ -190,11 +189,10 @@ def _check_args(a) -> float:
             raise UserError(str(err).replace(f"'{name}'", f"'{BY_NAME[name].flag}'")) from None
     t_final = (150.0 if a.over_initial_angles else 400.0) if a.t_final is None else a.t_final
     try:  # the horizon and the step as a sweep's run.t_final and run.dt are checked
-        n_steps_for(t_final, a.dt)
+        horizon_steps(t_final, a.dt)
     except UserError as err:
-        msg = str(err).replace("'t_final'", "'--t-final'").replace("'dt'", "'--dt'")
-        default = a.t_final is None and msg.startswith("'--t-final'")
-        raise UserError(msg + (" (the default horizon)" if default else "")) from None
+        default = a.t_final is None and str(err).startswith("'--t-final'")
+        raise UserError(f"{err}{' (the default horizon)' if default else ''}") from None
     return float(t_final)
 
 
