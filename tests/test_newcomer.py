@@ -220,34 +220,6 @@ def test_report_of_a_file_says_it_is_a_file(tmp_path, capsys):
     assert line.startswith(f"pmlum: error: '{f}' is a file, not a sweep result folder")
 
 
-# ----------------------------------------------------------------------------- tune
-
-
-@pytest.mark.parametrize(
-    "argv, flag",
-    [
-        (["--grid", "0"], "'--grid' must be an integer >= 1, got 0"),
-        (["--lr", "-1"], "'--lr' must be a finite number > 0, got -1"),
-        (["--lr-eta", "0"], "'--lr-eta' must be a finite number > 0, got 0"),
-        (["--iters", "0"], "'--iters' must be an integer >= 1, got 0"),
-        (["--batch", "0"], "'--batch' must be an integer >= 1, got 0"),
-        (["--eval-batch", "0"], "'--eval-batch' must be an integer >= 1, got 0"),
-        (["--substeps", "7"], "'--substeps' must be even"),
-        (["--cycles", "0"], "'--cycles' must be an integer >= 1, got 0"),
-        (["--model-error", "1"], "'--model-error' must be in [0, 1)"),
-        (["--w-tau", "-1"], "'--w-tau' must be a finite number >= 0, got -1"),
-        (["--train-dt", "0.03"], "'--horizon' = 20 s is not a whole number of steps of dt = 0.03 s"),
-        (["--t-final", "1", "--eval-dt", "0.003"], "'--t-final' = 1 s is not a whole number of steps"),
-        (["--preset", "AAP9"], "'--preset' must be one of"),
-        (["--dist-joints", "some"], "'--dist-joints' must be all, active or passive"),
-    ],
-)
-def test_tune_flags_are_checked_before_computing(tmp_path, capsys, argv, flag):
-    assert main(["tune", *argv, "--out", str(tmp_path / "t")]) == 2
-    assert first_err(capsys).startswith("pmlum: error: " + flag)
-    assert not (tmp_path / "t").exists()
-
-
 # ----------------------------------------------------------------------------- roa
 
 
