@@ -29,13 +29,15 @@ from ._common import RESULTS, SWEEPS, Timer, cpu, fmt, footer, machine_line, md,
 NAME = "tuning"
 MC = dict(
     sweep=str(SWEEPS / "mc_aap1_robust.toml"),
-    names=["P", "D", "e1", "e2", "eta1", "eta2", "approach_v"],
+    names=["P", "D", "e1", "e2", "eta1", "eta2", "approach_v", "A_max"],
     methods=("es", "cma", "random"),
+    tau_max=3.75,  # N m: 0.97 x the defaults' p95 on the validation rows (3.88 N m)
+    w_tau=10.0,
     settings=dict(iters=100, train_rows=1000, rows=64, pairs=4, sigma=0.1, lr=0.05, check_every=10, check_rows=512),
     held_out_rows=1024,
     out=str(RESULTS / "analysis" / "tuning" / "mc"),
 )
-SLICES = (("e1", "e2"), ("eta1", "eta2"), ("P", "D"), ("approach_v", "eta2"))
+SLICES = (("eta1", "eta2"), ("e1", "e2"), ("P", "D"), ("approach_v", "eta2"), ("A_max", "approach_v"))
 PAPER_NAMES = ["eta1", "eta2", "e1", "e2", "approach_v", "approach_T", "sb_margin"]
 PAPER_RUN = dict(dt=0.005, t_final=150.0, verify_dt=1e-3)
 PAPER_SETTINGS = dict(iters=60, train_rows=3, rows=3, pairs=8, sigma=0.1, lr=0.05, check_every=5, check_rows=3)
@@ -60,7 +62,7 @@ def settings(quick: bool) -> dict:
         mc_settings=MC["settings"],
         slices=SLICES,
         grid=8,
-        slice_rows=64,
+        slice_rows=32,
         presets=tuple(PAPER),
         paper_run=PAPER_RUN,
         paper_settings=PAPER_SETTINGS,
@@ -98,8 +100,12 @@ def _sensitivity_figure(sens: pd.DataFrame, res):
     z_es = res["traces"][0].best_z
     x_es, x0 = space.values(z_es), space.values(space.z0)
     slices = list(dict.fromkeys(sens["slice"]))
-    fig, axes = plt.subplots(1, len(slices), figsize=(4.3 * len(slices), 4.0), layout="constrained", squeeze=False)
-    for ax, name in zip(axes[0], slices):
+    cols = min(3, len(slices))
+    nrow = -(-len(slices) // cols)
+    fig, axes = plt.subplots(nrow, cols, figsize=(4.4 * cols, 3.9 * nrow), layout="constrained", squeeze=False)
+    for ax in axes.flat[len(slices) :]:
+        ax.set_visible(False)
+    for ax, name in zip(axes.flat, slices):
         s = sens[sens["slice"] == name]
         a, b = s["x_name"].iloc[0], s["y_name"].iloc[0]
         xs, ys = np.unique(s["x"]), np.unique(s["y"])
@@ -114,7 +120,7 @@ def _sensitivity_figure(sens: pd.DataFrame, res):
             getattr(ax, f"set_{axis}label")(f"{ax_name} [{k.unit or '-'}]")
         ax.set_title(f"{a} x {b} (others at the ES result)", fontsize=9)
         ax.legend(fontsize=7, loc="lower left")
-    fig.colorbar(im, ax=axes[0].tolist(), label="held-out success", shrink=0.9)
+    fig.colorbar(im, ax=axes.ravel().tolist(), label="held-out success", shrink=0.8)
     return fig
 
 
@@ -240,9 +246,12 @@ def main(argv=None) -> dict:
         methods=mc["methods"],
         settings=T.Settings(**s["mc_settings"]),
         held_out_rows=mc["held_out_rows"],
+        tau_max=mc["tau_max"],
+        w_tau=mc["w_tau"],
         out=None if work is None else work / "mc",
         progress=not a.quick,
-        command=f"pmlum tune sweeps/mc_aap1_robust.toml --tune {' '.join(mc['names'])} --method all",
+        command=f"pmlum tune sweeps/mc_aap1_robust.toml --tune {' '.join(mc['names'])} --method all "
+        f"--tau-max {mc['tau_max']:g} --w-tau {mc['w_tau']:g}",
     )
     t_mc = t()
     tab = res["table"]
@@ -259,6 +268,9 @@ def main(argv=None) -> dict:
     t_sens = t()
     sens.to_csv(d_out / "sensitivity.csv", index=False)
     save(_sensitivity_figure(sens, res), d_out / "sensitivity.png")
+    first = _first_run(s)
+    if first is not None:
+        first.reset_index().to_csv(d_out / "comparison_first_run.csv", index=False)
     es = traces[0]
     info = dict(sweep="sweeps/mc_aap1_robust.toml", name=d.name, profile="robust", method="es", status="complete")
     info.update(iterations=es.iterations, rollouts=es.rollouts, tau_max=es.tau_max)
@@ -383,7 +395,7 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         "validation and held-out rows are drawn from the file's axes with the seeds seed + 1, + 2 and + 3. What "
         "is judged is the real hybrid closed loop (`rollout_batch`, the file's dt and horizon). Each row scores "
         "`t_converged / t_final` if it converges and holds, `w_fail + grade` (3 + 0 for timeout, 0.25 "
-        "steering_failed, 0.5 not_switched, 1 diverged) if not, plus `max(0, max_abs_tau / tau_max - 1)` "
+        "steering_failed, 0.5 not_switched, 1 diverged) if not, plus `w_tau max(0, max_abs_tau / tau_max - 1)` "
         "(tau_max: the user's bound, `--tau-max`; by default the start's p95 of max_abs_tau on the validation rows); "
         "the objective is the mean score. Converging comes first (a failure costs at least three times the "
         "slowest success), then speed.",
@@ -409,8 +421,10 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         f"iterations, each {st.rows} training rows (from a pool of {n_train}) x {2 * st.pairs} candidates = one "
         f"batch of {st.batch} rollouts of {res['definition'].run.t_final:g} s at dt = {res['definition'].run.dt:g} s; "
         f"s = {st.sigma:g}, Adam step {st.lr:g}; validation {st.check_rows} rows every {st.check_every} iterations; "
-        f"held out: {n_held} rows. Torque bound tau_max = {fmt(tr_es.tau_max)} N m (the defaults' p95 on the "
-        f"validation rows). Tuning wall time (compile included), this machine: ES {fmt(by.loc['es', 'wall_s'])} s"
+        f"held out: {n_held} rows. Torque bound tau_max = {fmt(tr_es.tau_max)} N m with w_tau = "
+        f"{fmt(s['mc'].get('w_tau', 1.0))} (`--tau-max {fmt(tr_es.tau_max)} --w-tau {fmt(s['mc'].get('w_tau', 1.0))}`"
+        "; 0.97 x the defaults' p95 on the validation rows, 3.88 N m: see the first run below). Tuning wall time "
+        f"(compile included), this machine: ES {fmt(by.loc['es', 'wall_s'])} s"
         + "".join(f", {T.LABELS[m]} {fmt(by.loc[m, 'wall_s'])} s" for m in by.index if m not in ("defaults", "es"))
         + f"; the sensitivity map {fmt(t_sens)} s more. CPU: {machine['model']}, "
         f"{machine['cores']} cores, shared with other work while this ran.",
@@ -435,6 +449,24 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
             f"|tau| {fmt(r['tau_p95'])} N m."
         )
     others = [m for m in by.index if m not in ("defaults", "es")]
+    first = _first_run(s)
+    if first is not None:
+        f0, f1 = first.loc["defaults"], first.loc["es"]
+        lines += [
+            "",
+            "A first run (tuned as above but without `A_max`, torque bound the defaults' p95 on the validation "
+            "rows, 3.88 N m, w_tau = 1; same rows, seeds and budget) reached held-out success "
+            + ", ".join(
+                f"{T.LABELS[m]} {100 * first.loc[m, 'success']:.1f} % (median t_converged "
+                f"{fmt(first.loc[m, 't_conv_median'])} s, p95 max |tau| {fmt(first.loc[m, 'tau_p95'])} N m)"
+                for m in first.index
+            )
+            + f": ES's torque p95 was {fmt(f1['tau_p95'])} N m against the defaults' {fmt(f0['tau_p95'])}, just over "
+            "the torque condition of target 1. The peak torque of most rows is the cap A_max = 10 rad/s^2 of the "
+            "cycles times the link's inertia, so this run also tunes A_max, under a bound 3 % below the defaults' "
+            "p95 and a ten times larger weight. Its table: "
+            "[comparison_first_run.csv](tuning/comparison_first_run.csv).",
+        ]
     beat = all(
         es["success"] >= by.loc[m, "success"] or es["t_conv_median"] <= by.loc[m, "t_conv_median"] for m in others
     )
@@ -521,6 +553,14 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         "checkpoints this is the comparison only).",
     ]
     return lines
+
+
+def _first_run(s):
+    """The comparison table of the first Monte Carlo run, where it was kept (full runs only)."""
+    path = RESULTS / "analysis" / "tuning" / "mc_first" / "comparison.csv"
+    if s["mc"].get("out") is None or not path.exists():
+        return None
+    return pd.read_csv(path).set_index("setting")
 
 
 def _paper_values(paper_traces) -> pd.DataFrame:
