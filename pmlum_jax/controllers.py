@@ -38,9 +38,11 @@ class SteerState(NamedTuple):
 
 def when(flag, compute, skipped):
     """``compute()``, or ``skipped`` (what it would give) where the batch-level ``flag`` is
-    False: a ``lax.cond``, so the work is skipped for the whole batch; ``flag`` True (Python):
-    just ``compute()``."""
-    return compute() if flag is True else jax.lax.cond(flag, compute, lambda: skipped)
+    False: a ``lax.cond``, so the work is skipped for the whole batch; ``flag`` True or False
+    (Python): just ``compute()`` or ``skipped``."""
+    if flag is True or flag is False:
+        return compute() if flag else skipped
+    return jax.lax.cond(flag, compute, lambda: skipped)
 
 
 def every(x):
@@ -251,7 +253,7 @@ def approach_period(cp: ControlParams, v):
     return jnp.minimum(cp.approach_T, (jnp.pi / 4) / jnp.maximum(jnp.abs(v), 1e-12))
 
 
-def approach_push(cp: ControlParams, q2, v, q2d):
+def approach_push(cp: ControlParams, q2, v, q2d, barrier=None):
     """Whether to run an approach cycle now, and the velocity change it aims for (§7.2).
 
     ``E`` is the S_b entry edge (+-pi/2) and ``d`` the direction S_b needs (from E toward
@@ -266,13 +268,17 @@ def approach_push(cp: ControlParams, q2, v, q2d):
     along ``-d`` slower than ``approach_v``. A cycle starts only with room for it in the
     quadrant and, unless the PL is almost at rest, away from the quadrant edges
     (``|sin 2q| >= APPROACH_SIN_MIN``), where a cycle can do little. Returns ``(push, dv)``.
+    ``barrier``: a function the terms both outputs share pass through (the batched step's
+    fusion barrier; the result is the same).
     """
     q2, q2d = wrap(q2), wrap(q2d)
     half, one = jnp.asarray(jnp.pi / 2, q2.dtype), jnp.ones_like(q2)
     E = jnp.where(q2d >= 0, half, -half)
     d = jnp.where(q2d >= E, one, -one)
-    vd, va = v * d, cp.approach_v
     s2 = sincos(2 * q2)[0]
+    if barrier is not None:
+        q2, q2d, d, s2 = barrier((q2, q2d, d, s2))
+    vd, va = v * d, cp.approach_v
     feeder = (s2 >= 0) == (d > 0)
     fast = vd > APPROACH_FAST * va
     coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
@@ -318,6 +324,7 @@ class ModeEvents(NamedTuple):
 
     q2: jnp.ndarray  # the PL angle and velocity it is judged by (:func:`settled_pl`)
     v: jnp.ndarray
+    ask: jnp.ndarray  # STAGE1 with S_a, no switch, approach on: approach_push decides on a cycle
     dv: jnp.ndarray  # velocity change an approach cycle aims for (:func:`approach_push`)
     learn: jnp.ndarray  # a steering cycle ended: update the learned gain
     steer: jnp.ndarray  # start a steering cycle
@@ -339,8 +346,9 @@ def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     STAGE1. In DONE the links are held; a PL that drifts more than half the tolerance from
     q2d is steered again (a cycle if S_b holds, else STAGE1).
 
-    ``approaching`` False promises that no trajectory of the batch has ``approach`` on, so
-    that :func:`approach_push` is skipped (a batch-level flag; the result is the same).
+    ``approaching`` False: :func:`approach_push` is not evaluated, ``approach`` is False and
+    ``dv`` 0; the caller decides the approach cycles of the trajectories that ``ask`` for
+    one (:func:`decide_approach`; the batched step does it on those rows only).
     """
     q2d = q_d[-1]
     q2, v = settled_pl(cp, q, qd, q_d, Mp)
@@ -351,21 +359,28 @@ def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     approach_on = cp.approach > 0
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
+    ask = (st.mode == STAGE1) & sa & ~switch & approach_on
     push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d), (jnp.zeros((), bool), jnp.zeros_like(v)))
-    approach = (st.mode == STAGE1) & sa & ~switch & approach_on & push
     steer_end = cycle_end & (st.mode == STEER)
     at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
     drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
     return ModeEvents(
         q2=q2,
         v=v,
+        ask=ask,
         dv=dv,
         learn=steer_end,
         steer=switch | (steer_end & ~at_rest & sb) | (drifted & sb),
-        approach=approach,
+        approach=ask & push,
         done=steer_end & at_rest,
         to_stage1=(steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb),
     )
+
+
+def decide_approach(ev: ModeEvents, push, dv) -> ModeEvents:
+    """``ev`` with the decision of :func:`approach_push` (``push, dv``, needed only where
+    ``ev.ask``) of a :func:`mode_events` evaluated without it."""
+    return ev._replace(approach=ev.ask & push, dv=dv)
 
 
 def any_event(ev: ModeEvents):

@@ -131,8 +131,11 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
         tau_a, qdd_p = C.pfl(M, H, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         r = [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]]
-        M_all = (lambda: M) if full else (lambda: mass_bias_terms(scn.arm, q, qd, trig)[0])
-        extra = C.when(flags.disturbed, lambda: solve_terms(M_all(), r), [jnp.zeros_like(qdd_p)] * n)
+        # the later stages have the passive row of M: the rest of it is computed for the solve only
+        M_all = (lambda: M) if full else (lambda: mass_bias_terms(scn.arm, q, qd, trig)[0][:-1] + [M[-1]])
+        extra = C.when(
+            flags.disturbed, lambda: materialize(solve_terms(M_all(), r), token), [jnp.zeros_like(qdd_p)] * n
+        )
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
         M, H = materialize((M, H), token)
@@ -226,6 +229,12 @@ def _init(scn: Scenario) -> Carry:
 EVENT_LANES = 16
 BATCH_FLAGS = True
 DEVICE_ROWS = 512
+# APPROACH_LANES: the approach test (controllers.approach_push) is computed on the rows that ask
+# for it only, as the mode update is (False: on every row of a batch where some row has approach
+# on). LANE_BARRIERS: the gathered lanes of _on_event_lanes pass fusion barriers (False: none, and
+# XLA computes the update on every lane again, in the gathers that put the lanes back).
+APPROACH_LANES = True
+LANE_BARRIERS = True
 
 
 def _any(x):
@@ -233,7 +242,7 @@ def _any(x):
     return jnp.any(x) if BATCH_FLAGS else True
 
 
-def _on_event_lanes(f, mask, keep, *args):
+def _on_event_lanes(f, mask, keep, *args, token=None):
     """``vmap(f)(*args)`` for a function that gives ``keep`` wherever ``mask`` is False,
     computed on the ``mask`` lanes only.
 
@@ -241,6 +250,9 @@ def _on_event_lanes(f, mask, keep, *args):
     nothing is computed, with more every lane is (a ``lax.switch``). A row's bits are the
     same either way: the same arithmetic runs on it. Gathers only, no scatter or sort: XLA
     on CPU then compiles a whole rollout loop as one function (:mod:`pmlum_jax.host`).
+    ``token``: that of :func:`materialize`; the lane indices and the updated lanes pass its
+    barrier, else XLA fuses ``f`` into the gathers that put the lanes back and computes it
+    on every lane (and the binary search of the indices into every gather).
     """
     B = mask.shape[0]
     K = min(EVENT_LANES, B)
@@ -250,7 +262,9 @@ def _on_event_lanes(f, mask, keep, *args):
     def few():
         rank = jnp.cumsum(mask, dtype=jnp.int32)  # event lane b is the rank[b]-th one
         idx = jnp.searchsorted(rank, jnp.arange(1, K + 1, dtype=jnp.int32), method="scan_unrolled")  # B: none
-        out = jax.vmap(f)(*jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), args))
+        barrier = partial(materialize, token=token if LANE_BARRIERS else None)
+        rank, idx = barrier((rank, idx))
+        out = barrier(jax.vmap(f)(*jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), args)))
         back = lambda k, o: jnp.where(  # noqa: E731
             mask.reshape((B,) + (1,) * (k.ndim - 1)), jnp.take(o, rank - 1, axis=0, mode="clip"), k
         )
@@ -264,12 +278,14 @@ def _cycling(st: C.SteerState):
     return (st.mode == C.STEER) | (st.mode == C.APPROACH)
 
 
-def _observe(scn: Scenario, c: Carry, k, steering):
+def _observe(scn: Scenario, c: Carry, k):
     """The observer's estimate after the last step: it compares that step's change of
-    velocity with what the law asked for (:func:`controllers.observer_update`)."""
+    velocity with what the law asked for (:func:`controllers.observer_update`). It learns only
+    on a step run with the links held (STAGE1, DONE), where the law is eq. 16 on every active
+    link: the steering input is not evaluated (the result is the same)."""
     dt = scn.dt
     t = k * dt
-    v_end = jnp.stack(C.active_accel(scn.ctrl, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2, steering))
+    v_end = jnp.stack(C.active_accel(scn.ctrl, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2, False))
     m = v_end.shape[0]
     S = [[c.S_prev[i, j] for j in range(m)] for i in range(m)]
     updated = C.observer_update(scn.ctrl, c.steer, c.d_hat, S, c.qd_prev, c.qd[:m], c.v_prev, v_end, dt)
@@ -286,15 +302,27 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
     t = k * scn.dt
     cp, arm = scn.ctrl, controller_arm(scn)
     ev = jax.vmap(_state_events)(scn, c, t)
-    was_cycling = _any(_cycling(c.steer))
     observing = _any(cp.dob_tau > 0)
-    d_hat = C.when(observing, lambda: jax.vmap(_observe, (0, 0, None, None))(scn, c, k, was_cycling), c.d_hat)
-    approaching = _any(cp.approach > 0)
+    d_hat = C.when(observing, lambda: jax.vmap(_observe, (0, 0, None))(scn, c, k), c.d_hat)
+    approaching = False if APPROACH_LANES else _any(cp.approach > 0)
     events = jax.vmap(C.mode_events, (0,) * 9 + (None,))(
         arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
     )
+    if APPROACH_LANES:  # the approach test on the rows that ask for it only
+        no_push = (jnp.zeros_like(events.ask), jnp.zeros_like(events.v))
+        push, dv = _on_event_lanes(
+            partial(C.approach_push, barrier=partial(materialize, token=token)),
+            events.ask,
+            no_push,
+            cp,
+            events.q2,
+            events.v,
+            scn.q_d[:, -1],
+            token=token,
+        )
+        events = C.decide_approach(events, push, dv)
     st = _on_event_lanes(
-        C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events
+        C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events, token=token
     )
     flags = Flags(
         steering=_any(_cycling(st)),

@@ -66,6 +66,27 @@ def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes, flags, monkeypatch
                 np.testing.assert_array_equal(batch[k][i], v, err_msg=f"row {i} {k}")
 
 
+@pytest.mark.parametrize(
+    "approach_lanes, barriers",
+    [(True, True), pytest.param(False, True, marks=SLOW), pytest.param(True, False, marks=SLOW)],
+)
+def test_rows_of_rollout_batch_equal_their_single_runs(approach_lanes, barriers, monkeypatch):
+    """rollout_batch, fusion barriers on: the approach test on the rows that ask for it only
+    (APPROACH_LANES) or on every row, the event lanes with their barriers (LANE_BARRIERS) or
+    without; every row has its single run's bits, and the robust rows run approach cycles."""
+    monkeypatch.setattr(S, "APPROACH_LANES", approach_lanes)
+    monkeypatch.setattr(S, "LANE_BARRIERS", barriers)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("rows",))
+    fresh = jax.jit(lambda *a: S._rollout_batch.__wrapped__(*a), static_argnums=(1, 2, 4))  # a new trace
+    for scns in _mixed_rows():
+        singles = [jax.tree.map(np.asarray, S.rollout(scn, N_STEPS)[0]) for scn in scns]
+        batch = jax.tree.map(np.asarray, fresh(S.stack(scns), N_STEPS, False, jnp.ones((), jnp.int32), mesh))
+        assert batch["n_approach"].max() > 0 and batch["n_cycles"].max() > 0
+        for i, single in enumerate(singles):
+            for k, v in single.items():
+                np.testing.assert_array_equal(batch[k][i], v, err_msg=f"row {i} {k}")
+
+
 def test_event_lanes_branches(monkeypatch):
     """None, few and more lanes than the capacity with an event: the values of updating every lane."""
     monkeypatch.setattr(S, "EVENT_LANES", 2)
