@@ -68,7 +68,11 @@ def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes, flags, monkeypatch
 
 @pytest.mark.parametrize(
     "approach_lanes, barriers",
-    [(True, True), pytest.param(False, True, marks=SLOW), pytest.param(True, False, marks=SLOW)],
+    [
+        pytest.param(True, True, marks=SLOW),
+        pytest.param(False, True, marks=SLOW),
+        pytest.param(True, False, marks=SLOW),
+    ],
 )
 def test_rows_of_rollout_batch_equal_their_single_runs(approach_lanes, barriers, monkeypatch):
     """rollout_batch, fusion barriers on: the approach test on the rows that ask for it only
