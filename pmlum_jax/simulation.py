@@ -25,7 +25,17 @@ import numpy as np
 from . import controllers as C
 from .errors import UserError
 from .integrator import rk4_step
-from .model import Arm, endpoint, mass_and_bias, mass_bias_terms, relative_trig, solve_terms
+from .model import (
+    Arm,
+    _prefix_sums,
+    _suffix_sums,
+    coefficient_terms,
+    endpoint,
+    mass_and_bias,
+    mass_bias_terms,
+    relative_trig,
+    solve_terms,
+)
 from .params import resolve
 from .trig import sincos_parts
 
@@ -101,7 +111,7 @@ class Flags(NamedTuple):
     observing: jnp.ndarray  # some trajectory runs the disturbance observer (dob_tau > 0)
 
 
-def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags: Flags, full=True):
+def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags: Flags, coef, full=True):
     """Closed loop at one state: ``(qdd, tau_a, v, M_ctrl)``.
 
     ``v`` are the commanded active accelerations, ``tau_a`` the PFL torques that realise them
@@ -109,6 +119,7 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
     controller's mass matrix (nested lists). ``full`` False: only ``qdd`` will be used (the
     RK4 stages after the first), so with the exact model only the passive row of ``M`` and
     ``H`` is computed, and all of ``M`` only in the branch that adds a disturbance.
+    ``coef``: :func:`_coefficients` of the scenario.
     """
     q, qd = x
     v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid, flags.steering)
@@ -118,7 +129,7 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
     # fusion of every output that needs them (a sine and a cosine each, every M and H entry)
     v, parts = materialize((v, [sincos_parts(q[j]) for j in range(1, n)]), token)
     trig = materialize(relative_trig(q, parts), token)
-    M, H = mass_bias_terms(scn.arm, q, qd, trig)
+    M, H = _mass_bias(scn.arm, coef[0], q, qd, trig)
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque
         # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat),
@@ -132,19 +143,45 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         r = [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]]
         # the later stages have the passive row of M: the rest of it is computed for the solve only
-        M_all = (lambda: M) if full else (lambda: mass_bias_terms(scn.arm, q, qd, trig)[0][:-1] + [M[-1]])
+        M_all = (lambda: M) if full else (lambda: _mass_bias(scn.arm, coef[0], q, qd, trig)[0][:-1] + [M[-1]])
         extra = C.when(
             flags.disturbed, lambda: materialize(solve_terms(M_all(), r), token), [jnp.zeros_like(qdd_p)] * n
         )
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
         M, H = materialize((M, H), token)
-        M_ctrl, H_ctrl = materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig), token)
+        M_ctrl, H_ctrl = materialize(_mass_bias(scn.arm_ctrl, coef[1], q, qd, trig), token)
         tau_a, _ = C.pfl(M_ctrl, H_ctrl, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         rhs = materialize([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]], token)
         qdd = jnp.stack(solve_terms(M, rhs))
     return materialize(qdd, token), tau_a, v, M_ctrl
+
+
+def _coefficients(scn: Scenario):
+    """:func:`~pmlum_jax.model.coefficient_terms` of the plant and of the controller's model
+    (None with the exact model); both None without :data:`HOIST_COEFFICIENTS`."""
+    if not HOIST_COEFFICIENTS:
+        return None, None
+    return coefficient_terms(scn.arm), None if scn.arm_ctrl is None else coefficient_terms(scn.arm_ctrl)
+
+
+def _mass_bias(arm: Arm, c, q, qd, trig):
+    """:func:`~pmlum_jax.model.mass_bias_terms` of ``arm`` at ``q, qd`` (``trig``: its
+    :func:`~pmlum_jax.model.relative_trig`), from the coefficients ``c`` of ``arm``
+    (:func:`~pmlum_jax.model.coefficient_terms`) computed once per rollout: the same arithmetic,
+    but XLA recomputed them (about 30 element-ops) in the fusion of every entry of M and H, every
+    RK4 stage. ``c`` None: ``mass_bias_terms`` itself. tests/test_events.py checks the bits."""
+    if c is None:
+        return mass_bias_terms(arm, q, qd, trig)
+    n = q.shape[0]
+    sp, cp = trig
+    thd2 = [x**2 for x in _prefix_sums([qd[i] for i in range(n)])]
+    Ma = [[c[i][i] if i == j else c[i][j] * (cp[i] * cp[j] + sp[i] * sp[j]) for j in range(n)] for i in range(n)]
+    Ha = [sum(c[i][j] * (sp[i] * cp[j] - cp[i] * sp[j]) * thd2[j] for j in range(n) if j != i) for i in range(n)]
+    R = [_suffix_sums(row) for row in Ma]
+    M = [_suffix_sums([R[i][col] for i in range(n)]) for col in range(n)]
+    return M, _suffix_sums(Ha)
 
 
 def _vector_field(t, x, *args):
@@ -229,12 +266,17 @@ def _init(scn: Scenario) -> Carry:
 EVENT_LANES = 16
 BATCH_FLAGS = True
 DEVICE_ROWS = 512
-# APPROACH_LANES: the approach test (controllers.approach_push) is computed on the rows that ask
-# for it only, as the mode update is (False: on every row of a batch where some row has approach
-# on). LANE_BARRIERS: the gathered lanes of _on_event_lanes pass fusion barriers (False: none, and
-# XLA computes the update on every lane again, in the gathers that put the lanes back).
-APPROACH_LANES = True
+# APPROACH_LANES: per tile, the rows on which the approach test (controllers.approach_push) is
+# computed apart, those that ask for it, as the mode update's are (0: on every row of a batch
+# where some row has approach on). LANE_BARRIERS: the gathered lanes of _on_event_lanes pass
+# fusion barriers (False: none, and XLA computes the update on every lane again, in the gathers
+# that put the lanes back).
+# HOIST_COEFFICIENTS: the mass-matrix coefficients of the arms (model.coefficient_terms) are
+# computed once per rollout, outside the loop (False: in every evaluation of M and H, by
+# model.mass_bias_terms).
+APPROACH_LANES = 16
 LANE_BARRIERS = True
+HOIST_COEFFICIENTS = True
 
 
 def _any(x):
@@ -242,7 +284,7 @@ def _any(x):
     return jnp.any(x) if BATCH_FLAGS else True
 
 
-def _on_event_lanes(f, mask, keep, *args, token=None):
+def _on_event_lanes(f, mask, keep, *args, token=None, lanes=None):
     """``vmap(f)(*args)`` for a function that gives ``keep`` wherever ``mask`` is False,
     computed on the ``mask`` lanes only.
 
@@ -250,12 +292,13 @@ def _on_event_lanes(f, mask, keep, *args, token=None):
     nothing is computed, with more every lane is (a ``lax.switch``). A row's bits are the
     same either way: the same arithmetic runs on it. Gathers only, no scatter or sort: XLA
     on CPU then compiles a whole rollout loop as one function (:mod:`pmlum_jax.host`).
+    ``lanes``: the capacity (default :data:`EVENT_LANES`).
     ``token``: that of :func:`materialize`; the lane indices and the updated lanes pass its
     barrier, else XLA fuses ``f`` into the gathers that put the lanes back and computes it
     on every lane (and the binary search of the indices into every gather).
     """
     B = mask.shape[0]
-    K = min(EVENT_LANES, B)
+    K = min(EVENT_LANES if lanes is None else lanes, B)
     if K == 0:
         return jax.vmap(f)(*args)
 
@@ -292,7 +335,7 @@ def _observe(scn: Scenario, c: Carry, k):
     return jnp.where(k > 0, updated, c.d_hat)
 
 
-def _step(scn: Scenario, record: bool, token, c: Carry, k):
+def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     """One step of the whole batch (a leading axis on every leaf of ``scn`` and ``c``).
 
     Events and metrics on the state at ``t = k dt``, the mode update (computed on the few
@@ -319,6 +362,7 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
             events.v,
             scn.q_d[:, -1],
             token=token,
+            lanes=APPROACH_LANES,
         )
         events = C.decide_approach(events, push, dv)
     st = _on_event_lanes(
@@ -329,12 +373,12 @@ def _step(scn: Scenario, record: bool, token, c: Carry, k):
         disturbed=_any(scn.dist != 0) | _any(d_hat != 0),
         observing=observing,
     )
-    return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, 0, None, None))(
-        scn, c, ev, st, d_hat, k, flags
+    return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, 0, None, None, 0))(
+        scn, c, ev, st, d_hat, k, flags, coef
     )
 
 
-def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, flags: Flags, *, record, token):
+def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, flags: Flags, coef, *, record, token):
     """One trajectory: metrics of the step and one RK4 step in the new mode ``st``.
 
     Everything but the new ``(q, qd)`` depends only on the state at the start of the step:
@@ -352,9 +396,9 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, fla
     pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
     t_mid = t + dt / 2
     # the first RK4 stage is the state at the step start: it also gives the applied torque
-    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), scn, st, d_hat, t_mid, token, flags)
+    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), scn, st, d_hat, t_mid, token, flags, coef)
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
-    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, flags, k1=(c.qd, qdd))
+    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, flags, coef, k1=(c.qd, qdd))
     new = ev._replace(
         q=jnp.where(bad, c.q, q),
         qd=jnp.where(bad, c.qd, qd),
@@ -417,7 +461,8 @@ def metrics(scn: Scenario, c: Carry) -> dict:
 
 def _run(scn: Scenario, n_steps: int, record: bool, token):
     """:func:`rollout` of a batch (leading axis on every leaf): one ``lax.scan`` of :func:`_step`."""
-    c, traj = jax.lax.scan(partial(_step, scn, record, token), jax.vmap(_init)(scn), jnp.arange(n_steps))
+    coef = jax.vmap(_coefficients)(scn)  # once per row, outside the loop
+    c, traj = jax.lax.scan(partial(_step, scn, coef, record, token), jax.vmap(_init)(scn), jnp.arange(n_steps))
     met = jax.vmap(lambda s, c: metrics(s, _final(s, c, n_steps)))(scn, c)
     return met, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj) if record else None)
 

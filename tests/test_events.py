@@ -69,15 +69,16 @@ def test_rows_in_a_mixed_batch_equal_their_single_runs(lanes, flags, monkeypatch
 @pytest.mark.parametrize(
     "approach_lanes, barriers",
     [
-        pytest.param(True, True, marks=SLOW),
-        pytest.param(False, True, marks=SLOW),
-        pytest.param(True, False, marks=SLOW),
+        pytest.param(16, True, marks=SLOW),
+        pytest.param(0, True, marks=SLOW),
+        pytest.param(2, False, marks=SLOW),
     ],
 )
 def test_rows_of_rollout_batch_equal_their_single_runs(approach_lanes, barriers, monkeypatch):
     """rollout_batch, fusion barriers on: the approach test on the rows that ask for it only
-    (APPROACH_LANES) or on every row, the event lanes with their barriers (LANE_BARRIERS) or
-    without; every row has its single run's bits, and the robust rows run approach cycles."""
+    (APPROACH_LANES 16, or 2: often more rows ask than that) or on every row (0), the event lanes
+    with their barriers (LANE_BARRIERS) or without; every row has its single run's bits, and
+    the robust rows run approach cycles."""
     monkeypatch.setattr(S, "APPROACH_LANES", approach_lanes)
     monkeypatch.setattr(S, "LANE_BARRIERS", barriers)
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("rows",))
@@ -89,6 +90,25 @@ def test_rows_of_rollout_batch_equal_their_single_runs(approach_lanes, barriers,
         for i, single in enumerate(singles):
             for k, v in single.items():
                 np.testing.assert_array_equal(batch[k][i], v, err_msg=f"row {i} {k}")
+
+
+def test_hoisted_coefficients_give_the_model_bits():
+    """simulation._mass_bias from the coefficients computed once per rollout gives the bits of
+    model.mass_bias_terms, at random states of every preset."""
+    from pmlum_jax.model import PRESETS, coefficient_terms, mass_bias_terms, relative_trig
+
+    rng = np.random.default_rng(5)
+    for name in PRESETS:
+        arm = pj.preset(name)
+        n = arm.m.shape[0]
+        q, qd = jnp.asarray(rng.normal(0, 3, (2, n, 256)))  # joints first: 256 states per entry
+        trig = relative_trig(q)
+        for got, want in zip(
+            jax.tree.leaves(S._mass_bias(arm, coefficient_terms(arm), q, qd, trig)),
+            jax.tree.leaves(mass_bias_terms(arm, q, qd, trig)),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
 
 
 def test_event_lanes_branches(monkeypatch):
