@@ -95,6 +95,7 @@ def sensitivity(res, pairs, n: int, rows: int) -> pd.DataFrame:
 
 def _sensitivity_figure(sens: pd.DataFrame, res):
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     space = res["space"]
     z_es = res["traces"][0].best_z
@@ -111,12 +112,15 @@ def _sensitivity_figure(sens: pd.DataFrame, res):
         xs, ys = np.unique(s["x"]), np.unique(s["y"])
         P = s.pivot_table(index="y", columns="x", values="success").to_numpy()
         im = ax.pcolormesh(_edges(xs, space, a), _edges(ys, space, b), P, vmin=0, vmax=1, cmap="viridis")
-        ax.plot(x0[a], x0[b], "w^", ms=9, mec="k", label="defaults")
+        ax.plot(x0[a], x0[b], "w^", ms=9, mec="k", label="defaults' values")
         ax.plot(x_es[a], x_es[b], "r*", ms=12, mec="k", label="ES result")
-        for ax_name, axis in ((a, "x"), (b, "y")):
+        for ax_name, axis, v in ((a, "x", xs), (b, "y", ys)):
             k = space.knobs[space.names.index(ax_name)]
             if k.log:
                 getattr(ax, f"set_{axis}scale")("log")
+                ticks = v[:: max(1, len(v) // 4)]
+                getattr(ax, f"set_{axis}ticks")(ticks, [f"{t:.2g}" for t in ticks])
+                getattr(ax, f"{axis}axis").set_minor_formatter(NullFormatter())
             getattr(ax, f"set_{axis}label")(f"{ax_name} [{k.unit or '-'}]")
         ax.set_title(f"{a} x {b} (others at the ES result)", fontsize=9)
         ax.legend(fontsize=7, loc="lower left")
@@ -139,11 +143,12 @@ def _comparison_figure(tab: pd.DataFrame):
     labels = [T.LABELS[s] for s in tab["setting"]]
     x = np.arange(len(tab))
     fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(13, 4.2), layout="constrained")
-    ax.bar(x, tab["success"], color=[f"C{i}" if i else "0.6" for i in range(len(tab))])
+    colors = ["0.6"] + [f"C{i}" for i in range(len(tab) - 1)]  # the methods' colours of progress.png
+    ax.bar(x, tab["success"], color=colors)
     err = np.vstack([tab["success"] - tab["ci_lo"], tab["ci_hi"] - tab["success"]])
     ax.errorbar(x, tab["success"], yerr=np.clip(err, 0, None), fmt="none", ecolor="k", capsize=5)
     lo = max(0.0, float(tab["ci_lo"].min()) - 0.03)
-    ax.set_ylim(lo, 1.0)
+    ax.set_ylim(lo, 1.004)
     for xi, (k, n) in enumerate(zip(tab["converged"], tab["n"])):
         ax.text(xi, lo + 0.004, f"{k}/{n}", ha="center", va="bottom", fontsize=8, color="w")
     ax.yaxis.set_major_formatter(PercentFormatter(1.0))
@@ -153,7 +158,7 @@ def _comparison_figure(tab: pd.DataFrame):
     bx.set_ylabel("t_converged of converged rows [s]")
     bx.set_title("time to converge and hold", fontsize=10)
     bx.legend(fontsize=8)
-    cx.bar(x, tab["tau_p95"], color="C3")
+    cx.bar(x, tab["tau_p95"], color=colors)
     cx.set_ylabel("p95 of max |tau| [N m]")
     cx.set_title("peak torque", fontsize=10)
     for a in (ax, bx, cx):
@@ -333,7 +338,8 @@ def _paper_progress(paper_traces, path):
         ax.plot(it, f, "o-", ms=3, color=f"C{i}", label=preset)
         ax.plot(chosen, f[it.index(chosen)], "*", ms=12, color=f"C{i}", mec="k")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("objective at the mean (3 cases)")
+    ax.set_ylabel("objective of the mean, 3 cases at the tuning step")
+    ax.plot([], [], "k*", ms=10, label="kept (best at the paper's step)")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -350,10 +356,9 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
     n_train = len(res["pools"]["train"])
     n_held = int(d0["n"])
     tr_es = traces[0]
-    target1 = (es["success"] >= 0.985 or (es["t_ratio"] <= 0.7 and es["success"] >= d0["success"])) and (
-        es["tau_p95"] <= d0["tau_p95"]
-    )
-    sig = min(es["mcnemar_p"], es["wilcoxon_p"]) < 0.01
+    by_success = es["success"] >= 0.985 and es["mcnemar_p"] < 0.01
+    by_time = es["t_ratio"] <= 0.7 and es["success"] >= d0["success"] and es["wilcoxon_p"] < 0.01
+    target1 = (by_success or by_time) and es["tau_p95"] <= d0["tau_p95"]
     n_paper = int((ptab["tuned_status"] == "converged").sum())
     n_paper0 = int((ptab["defaults_status"] == "converged").sum())
     show = tab.assign(setting=[T.LABELS[x] for x in tab["setting"]])[
@@ -467,26 +472,17 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
             "p95 and a ten times larger weight. Its table: "
             "[comparison_first_run.csv](tuning/comparison_first_run.csv).",
         ]
-    beat = all(
-        es["success"] >= by.loc[m, "success"] or es["t_conv_median"] <= by.loc[m, "t_conv_median"] for m in others
-    )
     lines += [
         "",
         "Against the targets: (1) success >= 98.5 % or median t_converged <= 0.7 x the defaults' with success "
         "kept, p95 torque not above the defaults', significant at p < 0.01: "
-        f"**{'met' if target1 and sig else 'not met'}** "
-        f"(success {100 * es['success']:.1f} %, median ratio {fmt(es['t_ratio'])}, torque p95 "
-        f"{fmt(es['tau_p95'])} against {fmt(d0['tau_p95'])} N m, p = {_p(min(es['mcnemar_p'], es['wilcoxon_p']))}). "
-        f"(3) ES against CMA-ES and random search at equal budget: "
-        + "; ".join(
-            f"{T.LABELS[m]} {100 * by.loc[m, 'success']:.1f} % and {fmt(by.loc[m, 't_conv_median'])} s" for m in others
-        )
-        + f", ES {100 * es['success']:.1f} % and {fmt(es['t_conv_median'])} s: "
-        + ("ES at least matches them on one of the two" if beat else "**ES does not match them**")
-        + " (on success, "
-        + ", ".join(f"ES vs {T.LABELS[m]}: {_mcnemar_between(res, 'es', m)}" for m in others)
-        + f"). (4) 100 iterations over {n_train} training rows: ES took {fmt(by.loc['es', 'wall_s'])} s "
-        f"({'within' if by.loc['es', 'wall_s'] <= 600 else 'over'} the 10 minutes).",
+        f"**{'met' if target1 else 'not met'}** (success {100 * es['success']:.1f} %, McNemar p = "
+        f"{_p(es['mcnemar_p'])}; median t_converged ratio {fmt(es['t_ratio'])}, Wilcoxon p = {_p(es['wilcoxon_p'])}; "
+        f"torque p95 {fmt(es['tau_p95'])} against {fmt(d0['tau_p95'])} N m). (3) ES against CMA-ES and random "
+        "search at the same budget, on the same held-out rows: "
+        + "; ".join(_versus(res, by, m) for m in others)
+        + f". (4) 100 iterations over {n_train} training rows: ES took {fmt(by.loc['es', 'wall_s'])} s "
+        f"({'within' if by.loc['es', 'wall_s'] <= 600 else 'over'} the 10 minutes), with its validation checks.",
         "",
         "![comparison of the methods on the held-out rows](tuning/comparison.png)",
         "",
@@ -524,11 +520,17 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         f"the run checked (every {T.Settings(**s['paper_settings']).check_every} iterations, the start included) "
         f"is re-run at the paper's step, dt = {s['paper_run']['verify_dt']:g} s, for "
         f"{s['paper_run']['t_final']:g} s, and the one with the lowest objective there is kept (the star in the "
-        f"figure; `chosen_check` in its file). The defaults run at the same step. Wall time {fmt(t_paper)} s for "
-        "all presets.",
+        f"figure; `chosen_check` in its file). The defaults run at the same step. Wall time: tuning "
+        + ", ".join(f"{p} {fmt(tr.seconds)} s" for p, (_, tr, _) in paper_traces.items())
+        + f" (compile included); the re-runs at the paper's step {fmt(t_paper)} s for all presets (with the "
+        "tuning resumed from its checkpoints).",
         "",
         f"**Target 2: {n_paper} of {len(ptab)} converge and hold within {s['paper_run']['t_final']:g} s with the "
-        f"tuned parameters ({'met' if n_paper == len(ptab) else 'not met'}); {n_paper0} with the defaults.**",
+        f"tuned parameters ({'met' if n_paper == len(ptab) else 'not met'}); {n_paper0} with the defaults.** "
+        f"Tuned t_converged {fmt(ptab['tuned_t_converged'].min())} to {fmt(ptab['tuned_t_converged'].max())} s "
+        f"(defaults, where converged: {fmt(ptab['defaults_t_converged'].min())} to "
+        f"{fmt(ptab['defaults_t_converged'].max())} s); the paper shows every case at rest by about 50 s, which "
+        f"{int((ptab['tuned_t_converged'] <= 50).sum())} of the tuned runs reach.",
         "",
         md(ptab, ".4g"),
         "",
@@ -573,10 +575,18 @@ def _paper_values(paper_traces) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _mcnemar_between(res, a: str, b: str) -> str:
-    m = res["metrics"]
-    s = T.summary(m[a], m[b])
-    return f"+{s['only_this']} / -{s['only_defaults']}, p = {_p(s['mcnemar_p'])}"
+def _versus(res, by, m: str) -> str:
+    """ES against method ``m``: success (paired, McNemar) and median t_converged, in words."""
+    es, o = by.loc["es"], by.loc[m]
+    pair = T.summary(res["metrics"]["es"], res["metrics"][m])
+    succ = "matches" if es["success"] >= o["success"] else "**does not match**"
+    fast = "matches" if es["t_conv_median"] <= o["t_conv_median"] else "**does not match**"
+    return (
+        f"ES {succ} {T.LABELS[m]} on success ({100 * es['success']:.1f} % against {100 * o['success']:.1f} %; "
+        f"rows only ES / only {T.LABELS[m]} converges: {pair['only_this']} / {pair['only_defaults']}, McNemar p = "
+        f"{_p(pair['mcnemar_p'])}) and {fast} it on median t_converged ({fmt(es['t_conv_median'])} s against "
+        f"{fmt(o['t_conv_median'])} s)"
+    )
 
 
 def _ridge_text(sens: pd.DataFrame) -> str:

@@ -694,7 +694,7 @@ def checks_frame(space: Space, trace: Trace) -> pd.DataFrame:
 def plot_progress(space: Space, traces: list, path, title=""):
     """Objective per iteration (training minibatch, and validation checks) and the
     parameters' paths, one panel per tuned option with its unit."""
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, MaxNLocator, NullFormatter
 
     from .plots import plt
 
@@ -711,6 +711,10 @@ def plot_progress(space: Space, traces: list, path, title=""):
         if tr.checks:
             it, f, _ = zip(*tr.checks)
             ax.plot(it, f, "o-", color=c, lw=1.8, ms=4, label=f"{LABELS[tr.method]}: validation rows")
+    shown = [f for tr in traces for _, f, _ in tr.checks]
+    shown += [f for tr in traces if tr.method != "random" for f in tr.objective]
+    if shown:  # random search's minibatch best can be far above: keep the scale of the others
+        ax.set_ylim(0.9 * min(shown), 1.15 * max(shown))
     ax.set_xlabel("iteration")
     ax.set_ylabel("objective (mean row score, lower is better)")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -728,6 +732,9 @@ def plot_progress(space: Space, traces: list, path, title=""):
         bx.axhline(kn.start, color="0.5", ls=":", lw=1)
         if kn.log:
             bx.set_yscale("log")
+            bx.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            bx.yaxis.set_major_formatter(FormatStrFormatter("%.2g"))
+            bx.yaxis.set_minor_formatter(NullFormatter())
         bx.set_ylabel(f"{kn.name} [{kn.unit}]" if kn.unit else f"{kn.name} [-]")
         bx.set_xlabel("iteration")
         bx.xaxis.set_major_locator(MaxNLocator(integer=True))
