@@ -3,10 +3,12 @@ project, not a user tool: it measures the machine it runs on).
 
 Measures, in one process, the full hybrid AAP1 closed loop (stage 1, switching, steering with
 ``sb_margin = 0.3`` and link-m feedback; random initial angles) as trajectory-steps per
-second through the public :func:`pmlum_jax.rollout_batch`, at batch 1, 256 and 4096 in
-float64 and float32 (compile time apart, median of repeats), against baselines implemented
-here (:data:`BASELINES`; each a function ``(batch, n_steps) -> {"run_s", "rate"}`` that can be
-added to):
+second through the public :func:`pmlum_jax.rollout_batch`, at batch 1, 256, 1024 and 4096 in
+float64 and 1, 256 and 4096 in float32, and the same rows with the ``robust`` profile (what the
+README's first command, the Monte Carlo study and the tuner run; every remedy on) at batch 1,
+1024 (a sweep chunk) and 4096 in float64 (compile time apart, median of repeats), against
+baselines implemented here (:data:`BASELINES`; each a function ``(batch, n_steps) -> {"run_s",
+"rate"}`` that can be added to):
 
 * ``numpy vectorised RK4``: the same plant and PFL stage-1 controller, vectorised over the
   batch, with the stage-1 law only (no switching logic, no steering input), so it does less
@@ -14,7 +16,8 @@ added to):
 * ``scipy solve_ivp loop``: SciPy ``solve_ivp`` (RK45, rtol 1e-8) per trajectory on the same
   stage-1 closed loop, counted in equivalent steps of ``dt``.
 
-Then the sweep targets: a 10 000-row, 150 s AAP1 sweep at dt = 10 ms (wall time), one 150 s
+Then the sweep targets: a 10 000-row, 150 s AAP1 sweep at dt = 10 ms (wall time; with the
+paper and the robust profile in the head-to-head rounds, :func:`bench_turns`), one 150 s
 paper run at dt = 1 ms, and the peak resident memory of a 100 000-row sweep (a separate
 process; memory is flat in the horizon, so a 1 s horizon is used). Writes
 ``performance.md`` and ``performance/bench.csv``.
@@ -41,7 +44,7 @@ from pmlum_jax.cases import PAPER, paper_case
 from pmlum_jax.host import SMALL_LOOP_BYTES
 from pmlum_jax.model import mass_and_bias, preset
 from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_batch
-from pmlum_jax.sweep import run_sweep
+from pmlum_jax.sweep import load_definition, run_sweep
 
 from . import hlo
 from ._common import DOCS, ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser
@@ -52,13 +55,15 @@ QD = np.array(PAPER["AAP1"]["q_d"])
 Q0 = np.array(PAPER["AAP1"]["q0"])
 DT = 0.01
 P_GAIN, D_GAIN = 1.01, 1.775  # the paper's AAP1 case A gains
+PROFILES = {  # the bench's controller settings: name -> make_scenario's keywords
+    "paper": dict(sb_margin=0.3, link_m_feedback=True),  # the paper's method with two remedies
+    "robust": dict(profile="robust"),  # every remedy on: what users run
+}
 
 
-def _scenarios(batch: int, dtype):
+def _scenarios(batch: int, dtype, profile: str = "paper"):
     rng = np.random.default_rng(0)
-    base = make_scenario(
-        preset("AAP1"), Q0, QD, P=P_GAIN, D=D_GAIN, sb_margin=0.3, link_m_feedback=True, dt=DT, dtype=dtype
-    )
+    base = make_scenario(preset("AAP1"), Q0, QD, P=P_GAIN, D=D_GAIN, dt=DT, dtype=dtype, **PROFILES[profile])
     scn = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) + 0, base)
     return scn._replace(q0=scn.q0 + jnp.asarray(rng.normal(0, 0.2, (batch, 3)), scn.q0.dtype))
 
@@ -77,10 +82,11 @@ def _timed(fn, repeats: int) -> tuple[float, list[float]]:
     return first, runs
 
 
-def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3) -> dict:
-    """``rollout_batch`` on ``batch`` AAP1 trajectories: compile s (first call minus the median
-    run), median run s of ``repeats`` further calls, trajectory-steps/s."""
-    scn = _scenarios(batch, dtype)  # rollout_batch shards it over the devices itself
+def bench_jax(batch: int, dtype, n_steps: int, repeats: int = 3, profile: str = "paper") -> dict:
+    """``rollout_batch`` on ``batch`` AAP1 trajectories of ``profile`` (:data:`PROFILES`):
+    compile s (first call minus the median run), median run s of ``repeats`` further calls,
+    trajectory-steps/s."""
+    scn = _scenarios(batch, dtype, profile)  # rollout_batch shards it over the devices itself
     first, runs = _timed(lambda: jax.block_until_ready(rollout_batch(scn, n_steps)), repeats)
     run_s = float(np.median(runs))
     return dict(
@@ -224,20 +230,29 @@ def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> 
 
 SHIPPED = "batch-level step (as shipped)"
 NO_TILES = "a device's whole share at once, no tiles (DEVICE_ROWS = 0)"
+APPROACH_ALL = "approach test on every row (APPROACH_LANES = 0)"
+NO_LANE_BARRIERS = "no fusion barriers in the event lanes (LANE_BARRIERS = False)"
+NO_HOIST = "M's coefficients in every evaluation of M and H (HOIST_COEFFICIENTS = False)"
+BEFORE_ROBUST = "none of the three"
 LEVERS = {  # name: the trace-time settings of pmlum_jax.simulation it changes from the shipped ones
     SHIPPED: {},
     "mode update on every row (EVENT_LANES = 0)": dict(EVENT_LANES=0),
     "no batch-level skips (BATCH_FLAGS = False)": dict(BATCH_FLAGS=False),
     "neither: every row does all the work": dict(EVENT_LANES=0, BATCH_FLAGS=False),
+    APPROACH_ALL: dict(APPROACH_LANES=0),
+    NO_LANE_BARRIERS: dict(LANE_BARRIERS=False),
+    NO_HOIST: dict(HOIST_COEFFICIENTS=False),
+    BEFORE_ROBUST: dict(APPROACH_LANES=0, LANE_BARRIERS=False, HOIST_COEFFICIENTS=False),
     NO_TILES: dict(DEVICE_ROWS=0),
 }
+ROBUST_LEVERS = (SHIPPED, APPROACH_ALL, NO_LANE_BARRIERS, NO_HOIST, BEFORE_ROBUST)  # also timed on the robust profile
 
 
-def bench_levers(batch: int, n_steps: int, repeats: int, names=tuple(LEVERS)) -> pd.DataFrame:
-    """float64 throughput with each lever of :data:`LEVERS` in ``names`` switched off: one
-    executable per setting (a re-trace each), timed in turns so that a change of the machine's
-    load hits every setting alike; median of ``repeats`` turns."""
-    scn = _scenarios(batch, jnp.float64)
+def bench_levers(batch: int, n_steps: int, repeats: int, names=tuple(LEVERS), profile: str = "paper") -> pd.DataFrame:
+    """float64 throughput of ``profile`` (:data:`PROFILES`) with each lever of :data:`LEVERS` in
+    ``names`` switched off: one executable per setting (a re-trace each), timed in turns so that
+    a change of the machine's load hits every setting alike; median of ``repeats`` turns."""
+    scn = _scenarios(batch, jnp.float64, profile)
     mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
     scn = jax.device_put(scn, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rows")))
     token = jnp.ones((), jnp.int32)
@@ -267,6 +282,7 @@ def bench_levers(batch: int, n_steps: int, repeats: int, names=tuple(LEVERS)) ->
         [
             dict(
                 setting=name,
+                profile=profile,
                 batch=batch,
                 compile_s=compile_s[name],
                 run_s=float(np.median(r)),
@@ -287,41 +303,82 @@ TURNS = {  # the baselines of the targets: bench name -> function of analysis.ba
 }
 
 
-def bench_turns(batch: int, rounds: int) -> pd.DataFrame:
-    """JAX (float64 and float32) and the strongest baselines timed in turns: each of ``rounds`` rounds runs
-    every implementation once (at its steps of :data:`BASELINES`), so that a change of the
-    machine's load hits all of them alike. Per implementation: the median rate, and the
-    median over rounds of JAX's rate divided by its rate in the same round."""
+SMALL = 1024  # the smaller batch of the turns: a sweep chunk (the default chunk size)
+
+
+def _sweep_runner(rows: int, t_final: float, profile: str):
+    """``(row-steps, run)``: the ``rows``-row sweep of :func:`sweep_definition` with ``profile``,
+    compiled before (a sweep of one chunk of the same size, so that the same function serves it)."""
+    d = sweep_definition(rows, t_final, profile=profile)
+    chunks = -(-rows // load_definition(d).run.chunk_size)
+    run_sweep(sweep_definition(-(-rows // chunks), t_final, profile=profile), progress=False)  # compile
+    return rows * n_steps_for(t_final, DT), lambda: run_sweep(d, progress=False)
+
+
+def bench_turns(batch: int, rounds: int, sweep_rows: int = 0, sweep_rounds: int = 0, t_final: float = 150.0):
+    """JAX and the strongest baselines timed in turns: each of ``rounds`` rounds runs every
+    implementation once (at its steps of :data:`BASELINES`), so that a change of the machine's
+    load hits all of them alike. JAX: float64 and float32 at ``batch``, and the robust profile
+    beside the paper profile at ``batch`` and at :data:`SMALL` rows; with ``sweep_rows``, the
+    first ``sweep_rounds`` rounds also run the ``sweep_rows``-row, ``t_final`` sweep of
+    :func:`sweep_definition` with each profile (in this process, compiled before the rounds).
+    Per implementation: the median rate (row-steps per second), the median over rounds of JAX's
+    float64 paper-profile rate at ``batch`` divided by its rate in the same round, and for the
+    robust profile the median over rounds of its rate over the paper profile's of the same size."""
     from analysis import baselines
 
     q0, qd0 = baselines.start_states(batch)
-    runs = {}
-    for name, dtype in (("jax float64", jnp.float64), ("jax float32", jnp.float32)):
-        scn = _scenarios(batch, dtype)
+    runs = {}  # name: (row-steps of a call, the call, rounds it runs in)
+    jax_runs = (
+        ("jax float64", jnp.float64, "paper", batch),
+        ("jax float32", jnp.float32, "paper", batch),
+        ("jax float64 robust", jnp.float64, "robust", batch),
+        (f"jax float64, batch {SMALL}", jnp.float64, "paper", SMALL),
+        (f"jax float64 robust, batch {SMALL}", jnp.float64, "robust", SMALL),
+    )
+    for name, dtype, profile, b in jax_runs:
+        scn = _scenarios(b, dtype, profile)
         jax.block_until_ready(rollout_batch(scn, 1500))  # compile
-        runs[name] = (1500, lambda scn=scn: jax.block_until_ready(rollout_batch(scn, 1500)))
+        runs[name] = (b * 1500, lambda scn=scn: jax.block_until_ready(rollout_batch(scn, 1500)), rounds)
     for name, function in TURNS.items():
         if name in BASELINES:
             fn, steps = getattr(baselines, function), BASELINES[name][2]
             fn(q0[:2], qd0[:2], n_steps=2)  # compile (Numba) or warm up
-            runs[name] = (steps, lambda fn=fn, steps=steps: fn(q0, qd0, n_steps=steps))
+            runs[name] = (batch * steps, lambda fn=fn, steps=steps: fn(q0, qd0, n_steps=steps), rounds)
+    sweeps = {}
+    if sweep_rows:
+        for profile in PROFILES:
+            name = f"sweep {sweep_rows} rows x {t_final:g} s, {profile} profile"
+            runs[name] = (*_sweep_runner(sweep_rows, t_final, profile), sweep_rounds)
+            sweeps[profile] = name
     rates = {name: [] for name in runs}
-    for _ in range(rounds):
-        for name, (steps, fn) in runs.items():
-            t = time.perf_counter()
-            fn()
-            rates[name].append(batch * steps / (time.perf_counter() - t))
+    walls = {name: [] for name in runs}
+    for i in range(rounds):
+        for name, (row_steps, fn, n) in runs.items():
+            if i < n:
+                t = time.perf_counter()
+                fn()
+                walls[name].append(time.perf_counter() - t)
+                rates[name].append(row_steps / walls[name][-1])
     jax_rates = np.array(rates["jax float64"])
-    return pd.DataFrame(
-        [
+    pairs = {"jax float64 robust": "jax float64", f"jax float64 robust, batch {SMALL}": f"jax float64, batch {SMALL}"}
+    pairs |= {sweeps["robust"]: sweeps["paper"]} if sweeps else {}
+    rows = []
+    for name, r in rates.items():
+        r = np.array(r)
+        paper = pairs.get(name)
+        rows.append(
             {
                 "impl": name,
                 "traj-steps/s (median)": float(np.median(r)),
-                "JAX float64 is (median of rounds)": float(np.median(jax_rates / np.array(r))),
+                "wall s (median)": float(np.median(walls[name])),
+                "JAX float64 is (median of rounds)": float(np.median(jax_rates[: len(r)] / r)),
+                "x paper profile, same size (median of rounds)": (
+                    float(np.median(r / np.array(rates[paper]))) if paper else float("nan")
+                ),
             }
-            for name, r in rates.items()
-        ]
-    )
+        )
+    return pd.DataFrame(rows)
 
 
 def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
@@ -430,16 +487,17 @@ def bench_cache(batch: int, n_steps: int, rows: int, t_final: float) -> pd.DataF
     return pd.DataFrame(rows_out)
 
 
-def sweep_definition(rows: int, t_final: float, chunk_size: int | None = None) -> dict:
-    """The bench's sweep: the bench scenario's initial PL angles and velocities at random;
-    ``chunk_size`` None: the default of sweep definitions."""
+def sweep_definition(rows: int, t_final: float, chunk_size: int | None = None, profile: str = "paper") -> dict:
+    """The bench's sweep: the bench scenario's initial PL angles and velocities at random, with
+    the controller settings of ``profile`` (:data:`PROFILES`); ``chunk_size`` None: the default
+    of sweep definitions."""
     run = {"dt": DT, "t_final": t_final, "samples": rows} | ({"chunk_size": chunk_size} if chunk_size else {})
     return {
         "name": "bench",
         "seed": 0,
         "preset": "AAP1",
         "case": "A",
-        "base": {"sb_margin": 0.3, "link_m_feedback": True},
+        "base": dict(PROFILES[profile]),
         "run": run,
         "axes": {"q0_3": {"uniform": [0.5, 1.1]}, "qd0_3": {"uniform": [-0.05, 0.05]}},
     }
@@ -476,18 +534,25 @@ def run(quick: bool = False, repeats: int = 3) -> tuple[pd.DataFrame, dict]:
         jax.config.update("jax_enable_compilation_cache", cached)
 
 
+JAX_PAPER = ("jax float64", "jax float32")  # the paper profile's rows of the table
+
+
 def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
     steps = 200 if quick else 1500
     rows = []
     sizes = (
-        ((jnp.float64, "float64", (8,)),)
+        ((jnp.float64, "float64", "paper", (8,)), (jnp.float64, "float64", "robust", (8,)))
         if quick
-        else ((jnp.float64, "float64", (1, 256, 4096)), (jnp.float32, "float32", (1, 256, 4096)))
+        else (
+            (jnp.float64, "float64", "paper", (1, 256, SMALL, 4096)),
+            (jnp.float64, "float64", "robust", (1, SMALL, 4096)),
+            (jnp.float32, "float32", "paper", (1, 256, 4096)),
+        )
     )
-    for dtype, name, batches in sizes:
+    for dtype, name, profile, batches in sizes:
         for batch in batches:
-            r = bench_jax(batch, dtype, steps if batch > 1 else 10 * steps, repeats)
-            rows.append(dict(impl=f"jax {name}", batch=batch, **r))
+            r = bench_jax(batch, dtype, steps if batch > 1 else 10 * steps, repeats, profile)
+            rows.append(dict(impl=f"jax {name}" + (f" {profile}" if profile != "paper" else ""), batch=batch, **r))
     for name, (fn, batch, n_full, n_quick) in BASELINES.items():
         b = min(batch, 256) if quick and batch > 4 else (1 if quick else batch)
         rows.append(dict(impl=name, batch=b, compile_s=0.0, **fn(b, n_quick if quick else n_full)))
@@ -496,15 +561,17 @@ def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
     for name in BASELINES:
         df[f"x {name}"] = df["rate"] / ref[name]
     extra = {"numpy baseline model vs pmlum_jax.model (max abs diff)": check_numpy_model()}
-    rates = {(i.split()[-1], b): v for (i, b), v in df.set_index(["impl", "batch"])["rate"].items() if "jax" in i}
+    rates = {(i.split()[1], b): v for (i, b), v in df.set_index(["impl", "batch"])["rate"].items() if i in JAX_PAPER}
     if not quick:
         single = bench_single(150.0, repeats=repeats)
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"] = single["compile_s"]
         extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"] = single["run_s"]
         rates[("float64", 1)] = 150_000 / single["run_s"]
-        extra["turns"] = bench_turns(4096, 2 * repeats + 1)
+        extra["turns"] = bench_turns(4096, 2 * repeats + 1, 10_000, repeats)
         tiles = bench_levers(32768, steps // 5, 2 * repeats + 1, (SHIPPED, NO_TILES))
-        extra["levers"] = pd.concat([bench_levers(4096, steps, 2 * repeats + 1), tiles], ignore_index=True)
+        robust = bench_levers(SMALL, steps, 2 * repeats + 1, ROBUST_LEVERS, "robust")
+        paper = bench_levers(4096, steps, 2 * repeats + 1)
+        extra["levers"] = pd.concat([paper, tiles, robust], ignore_index=True)
         extra["settings"] = bench_settings(4096, steps, repeats)
         extra["cache"] = bench_cache(4096, steps, 10_000, 150.0)
         extra["peak RSS of a 100000-row sweep: MB"] = peak_memory_mb(100_000)
@@ -523,7 +590,14 @@ def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
     sweep = "sweep 10000 rows, wall s"
     single = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"]
     turns = extra["turns"].set_index("impl")["JAX float64 is (median of rounds)"]
+    robust = extra["turns"].set_index("impl")["x paper profile, same size (median of rounds)"]
     rows = [
+        ("robust / paper profile, batch 4096 (timed in turns)", robust["jax float64 robust"], ">= 0.85"),
+        (
+            f"robust / paper profile, batch {SMALL} (timed in turns)",
+            robust[f"jax float64 robust, batch {SMALL}"],
+            ">= 0.85",
+        ),
         ("x numba prange full hybrid (timed in turns)", turns["numba prange full hybrid"], ">= 1.5"),
         ("x numba prange stage 1 (timed in turns)", turns["numba prange stage 1"], ">= 1.0"),
         ("x numpy unrolled full hybrid (timed in turns)", turns["numpy unrolled full hybrid"], ">= 10"),
@@ -596,6 +670,19 @@ def main(argv=None) -> dict:
         )
         + " (the Numba loops need the `bench` extra).",
     ]
+    if ("jax float64 robust", big) in r.index:
+        lines.append(
+            "- the robust profile (every remedy on: what the README's first command, the Monte Carlo study and the "
+            "tuner run), on the same rows: "
+            + "; ".join(
+                f"batch {b}: {r[('jax float64 robust', b)]:.3g} trajectory-steps/s, "
+                f"{r[('jax float64 robust', b)] / r[('jax float64', b)]:.2f} x the paper profile"
+                for i, b in r.index
+                if i == "jax float64 robust" and ("jax float64", b) in r.index
+            )
+            + " (run minutes apart; the ratios of the targets are timed in turns; the robust rows run the paper "
+            "rows' executable, so their compile time is 0)."
+        )
     if not a.quick:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
     tables = {k: extra.pop(k) for k in ("turns", "levers", "settings", "cache", "step cost") if k in extra}
@@ -605,14 +692,17 @@ def main(argv=None) -> dict:
             "turns",
             "Head to head, timed in turns",
             "The table above times each implementation on its own, minutes apart, on a shared machine. Here JAX "
-            "(batch 4096) and the baselines of the targets run one after another in each round, so a change of "
-            "load hits all alike; the ratios of the targets are the medians over the rounds:",
+            "(batch 4096; the paper and the robust profile also at batch 1024, a sweep chunk) and the baselines of "
+            "the targets run one after another in each round, so a change of load hits all alike; the ratios of the "
+            "targets are the medians over the rounds. The 10 000-row, 150 s sweeps (chunk size the default, "
+            "compiled before the rounds) run in the first rounds only (as many as the repeats); their rate is "
+            "row-steps per second of wall time:",
         ),
         (
             "levers",
             "What each lever of the step buys",
-            "The full hybrid, float64, at batch 4096 (and 32 768 for the tiles), with the batch-level step's "
-            "levers switched off one at a time "
+            "The full hybrid, float64, at batch 4096 (and 32 768 for the tiles; the robust profile at batch 1024, "
+            "a sweep chunk, for the levers it needs), with the batch-level step's levers switched off one at a time "
             "(trace-time settings of `pmlum_jax/simulation.py`; every setting gives the same bits, "
             "`tests/test_events.py`):",
         ),
