@@ -276,6 +276,11 @@ def main(argv=None) -> dict:
     first = _first_run(s)
     if first is not None:
         first.reset_index().to_csv(d_out / "comparison_first_run.csv", index=False)
+    shipped = None
+    if not a.quick:  # the shipped sweep's own rows (seed 0) with the ES result, through the sweep engine
+        from pmlum_jax.sweep import run_sweep
+
+        shipped = run_sweep(load_definition(mc["sweep"], res["values"]["es"]), progress=False)
     es = traces[0]
     info = dict(sweep="sweeps/mc_aap1_robust.toml", name=d.name, profile="robust", method="es", status="complete")
     info.update(iterations=es.iterations, rollouts=es.rollouts, tau_max=es.tau_max)
@@ -321,7 +326,7 @@ def main(argv=None) -> dict:
     ptab.to_csv(d_out / "paper_cases.csv", index=False)
     _paper_progress(paper_traces, d_out / "paper_progress.png")
 
-    lines = _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper)
+    lines = _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper, shipped)
     lines += footer(NAME, a.quick, clock())
     (out / f"{NAME}.md").write_text("\n".join(lines))
     print(f"wrote {out / (NAME + '.md')} and {d_out}/ in {clock():.0f} s")
@@ -348,7 +353,7 @@ def _paper_progress(paper_traces, path):
     plt.close(fig)
 
 
-def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper) -> list[str]:
+def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper, shipped=None) -> list[str]:
     by = tab.set_index("setting")
     d0, es = by.loc["defaults"], by.loc["es"]
     space, traces = res["space"], res["traces"]
@@ -454,6 +459,14 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
             f"|tau| {fmt(r['tau_p95'])} N m."
         )
     others = [m for m in by.index if m not in ("defaults", "es")]
+    if shipped is not None:
+        ok = shipped["status"].eq("converged")
+        lines.append(
+            f"- On the shipped sweep's own {len(shipped)} rows (seed 0, where [the Monte Carlo page](monte_carlo.md) "
+            f"reports the defaults), `pmlum sweep sweeps/mc_aap1_robust.toml --params docs/tuning/mc_aap1_robust.toml` "
+            f"converges {int(ok.sum())} ({100 * ok.mean():.1f} %), median t_converged "
+            f"{fmt(shipped.loc[ok, 't_converged'].median())} s."
+        )
     first = _first_run(s)
     if first is not None:
         f0, f1 = first.loc["defaults"], first.loc["es"]
