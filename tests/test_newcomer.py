@@ -106,6 +106,7 @@ uniform = [-0.05, 0.05]
     return path
 
 
+@pytest.mark.slow  # a subprocess and its compile (17-40 s); test_cli checks the interrupt in-process
 def test_sweep_ctrl_c_stops_cleanly_and_resumes(tmp_path):
     from pmlum_jax.sweep import load_results, run_sweep
 
