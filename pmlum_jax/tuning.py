@@ -515,6 +515,8 @@ def run_method(
     if checkpoint is not None and Path(checkpoint).exists():
         with open(checkpoint, "rb") as f:
             method, trace = pickle.load(f)
+        if trace.done:  # a finished run: its wall time and rollouts stay as they were
+            return trace
 
     def check(z, it):
         nonlocal obj
