@@ -522,6 +522,14 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         "![sensitivity](tuning/sensitivity.png)",
         "",
         _ridge_text(sens),
+        ""
+        if a.quick
+        else "Read from the panels of this run (32 rows per cell): eta1 and eta2 work only together, along a "
+        "narrow diagonal (eta2 about eta1 to eta1 + 0.1); a step of 0.2 off it loses most rows, which is the ridge "
+        "the issue's probe fell off (eta1 0.5 with eta2 0.8: 0 %). With eta1 at the ES result, eta2 >= 0.7 fails "
+        "whatever approach_v; approach_v below about 0.03 rad/s loses rows at any A_max, and above about 0.1 rad/s "
+        "with a small A_max. e1, e2 do not matter over their whole interval, and the gains only where D is small "
+        "and P large.",
         "",
         "## The paper's 12 cases",
         "",
@@ -608,7 +616,7 @@ def _ridge_text(sens: pd.DataFrame) -> str:
         good = (s["success"] >= s["success"].max() - 0.05).mean()
         parts.append(
             f"{name}: success {100 * s['success'].min():.0f}-{100 * s['success'].max():.0f} % over the panel, "
-            f"{100 * good:.0f} % of its points within 5 points of the best"
+            f"{int(round(good * len(s)))} of its {len(s)} points within 5 points of the best"
         )
     return "Over each slice: " + "; ".join(parts) + "."
 
