@@ -112,16 +112,14 @@ def test_roa_quick(tmp_path):
 def test_tuning_quick(tmp_path):
     from analysis import tuning
 
-    res = tuning.main(["--quick", "--out", str(tmp_path)])
+    tuning.main(["--quick", "--out", str(tmp_path)])
     text = _page(tmp_path / "tuning.md")
-    assert "## Comparison table" in text
+    assert "## Monte Carlo distribution" in text and "## The paper's 12 cases" in text
     cmp = pd.read_csv(tmp_path / "tuning" / "comparison.csv")
-    assert list(cmp["gains"])[0] == "paper" and list(cmp["gains"])[-1] == "tuned" and len(cmp) == 3
-    assert ((cmp["success_rate"] >= 0) & (cmp["success_rate"] <= 1)).all()
-    assert (cmp["n"] == 4).all()
-    assert "[base]" in (tmp_path / "tuning" / "tuned.toml").read_text()
-    assert np.isfinite(res["result"].final_loss)
-    for name in ("loss.png", "comparison.png"):
+    assert list(cmp["setting"]) == ["defaults", "es", "cma", "random"] and (cmp["n"] == 8).all()
+    assert ((cmp["success"] >= 0) & (cmp["success"] <= 1)).all()
+    assert "[base]" in (tmp_path / "tuning" / "mc_aap1_robust.toml").read_text()
+    for name in ("progress.png", "comparison.png", "sensitivity.png", "paper_progress.png"):
         _image(tmp_path / "tuning" / name)
 
 
