@@ -1,5 +1,5 @@
-"""The study scripts of analysis/ in their --quick mode (so they cannot rot), and the README
-against what the code generates (the option table) and what the repository holds (its links)."""
+"""The study scripts of analysis/ in their --quick mode, so that they cannot rot (the README's
+promises are checked in test_readme.py)."""
 
 import json
 import re
@@ -160,37 +160,3 @@ def test_pmlum_bench_is_no_longer_a_command(capsys):
         main(["bench"])
     assert e.value.code == 2
     assert "invalid choice: 'bench'" in capsys.readouterr().err
-
-
-# ----------------------------------------------------------------------------- README
-
-
-def test_readme_holds_exactly_the_generated_option_table():
-    from pmlum_jax.params import option_table
-
-    readme = (ROOT / "README.md").read_text()
-    table = option_table()
-    assert table in readme
-    # and no other version of it: the table's header appears once
-    assert readme.count(table.splitlines()[0]) == 1
-
-
-def test_readme_links_stay_inside_the_repository():
-    readme = (ROOT / "README.md").read_text()
-    outside = ("../" + "shared", "METHOD" + ".md")  # spelled apart so this file does not name them
-    assert not any(name in readme for name in outside)
-    links = re.findall(r"\]\(([^)#\s]+)", readme)
-    assert links
-    for link in links:
-        assert not link.startswith(("http://", "https://", "/", "..")), link
-        assert (ROOT / link).exists(), link
-    for page in (
-        "docs/method.md",
-        "docs/paper_cases.md",
-        "docs/monte_carlo.md",
-        "docs/roa.md",
-        "docs/tuning.md",
-        "docs/performance.md",
-    ):
-        assert page in links, page
-        assert (ROOT / page).exists(), page
