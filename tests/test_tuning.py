@@ -6,6 +6,8 @@ Every rollout here has one shape (16 rows, 100 s at dt = 0.05 s), so the file co
 """
 
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -199,7 +201,11 @@ def test_cli_refuses_a_sweep_without_random_axes(tmp_path, capsys, monkeypatch):
     assert "no random axes" in err and err.count("\n") == 1
 
 
-def test_interrupt_writes_best_so_far_and_resumes(tiny_file, tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize(
+    "signum, status, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
+def test_interrupt_writes_best_so_far_and_resumes(signum, status, word, tiny_file, tmp_path, capsys, monkeypatch):
+    """Ctrl-C (SIGINT) and SIGTERM alike."""
     args = ["tune", str(tiny_file), "--tune", "eta2", "--iters", "6", "--train-rows", "16", "--rows", "4"]
     args += ["--pairs", "2", "--sigma", "0.3", "--check-every", "2", "--check-rows", "16", "--held-out-rows", "16"]
     args += ["--out", str(tmp_path / "o"), "--no-progress"]
@@ -208,12 +214,12 @@ def test_interrupt_writes_best_so_far_and_resumes(tiny_file, tmp_path, capsys, m
     def flaky(self, *a, **k):
         calls.append(1)
         if len(calls) == 4:
-            raise KeyboardInterrupt
+            os.kill(os.getpid(), signum)
         return real(self, *a, **k)
 
     monkeypatch.setattr(T.Evaluator, "candidates", flaky)
-    assert main(args) == 130
-    assert "pmlum: interrupted: best parameters so far" in capsys.readouterr().err
+    assert main(args) == status
+    assert f"pmlum: {word}: best parameters so far" in capsys.readouterr().err
     toml = read_toml(tmp_path / "o" / "tuned.toml")
     assert toml["tuning"]["status"] == "interrupted" and toml["tuning"]["iterations"] == 3
     assert 0 < toml["base"]["eta2"] < 1
