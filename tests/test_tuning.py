@@ -201,11 +201,17 @@ def test_cli_refuses_a_sweep_without_random_axes(tmp_path, capsys, monkeypatch):
     assert "no random axes" in err and err.count("\n") == 1
 
 
-@pytest.mark.parametrize(
-    "signum, status, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
-)
-def test_interrupt_writes_best_so_far_and_resumes(signum, status, word, tiny_file, tmp_path, capsys, monkeypatch):
-    """Ctrl-C (SIGINT) and SIGTERM alike."""
+def _ctrl_c():
+    raise KeyboardInterrupt  # what Ctrl-C raises (SIGINT itself is ignored in a background job)
+
+
+def _sigterm():
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+@pytest.mark.parametrize("interrupt, status, word", [(_ctrl_c, 130, "interrupted"), (_sigterm, 143, "terminated")])
+def test_interrupt_writes_best_so_far_and_resumes(interrupt, status, word, tiny_file, tmp_path, capsys, monkeypatch):
+    """Ctrl-C and SIGTERM alike."""
     args = ["tune", str(tiny_file), "--tune", "eta2", "--iters", "6", "--train-rows", "16", "--rows", "4"]
     args += ["--pairs", "2", "--sigma", "0.3", "--check-every", "2", "--check-rows", "16", "--held-out-rows", "16"]
     args += ["--out", str(tmp_path / "o"), "--no-progress"]
@@ -214,7 +220,7 @@ def test_interrupt_writes_best_so_far_and_resumes(signum, status, word, tiny_fil
     def flaky(self, *a, **k):
         calls.append(1)
         if len(calls) == 4:
-            os.kill(os.getpid(), signum)
+            interrupt()
         return real(self, *a, **k)
 
     monkeypatch.setattr(T.Evaluator, "candidates", flaky)
