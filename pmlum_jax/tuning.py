@@ -721,7 +721,7 @@ def plot_progress(space: Space, traces: list, path, title=""):
     ax.set_ylabel("objective (mean row score, lower is better)")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0))  # beside the curves, not on them
     if title:
         ax.set_title(title, fontsize=10)
     for j, kn in enumerate(space.knobs):
