@@ -146,15 +146,16 @@ def relative_trig(q, parts=None):
     return sp, cp
 
 
-def mass_bias_terms(arm: Arm, q, qd, trig=None):
+def mass_bias_terms(arm: Arm, q, qd, trig=None, coef=None):
     """``M`` (nested lists) and ``H`` (list) of scalars: the unrolled form used in the hot path.
 
-    ``trig``: :func:`relative_trig` of ``q`` when already computed. ``M = S^T Ma S`` and
-    ``H = S^T Ha`` are suffix sums of the absolute-angle forms.
+    ``trig``: :func:`relative_trig` of ``q``, ``coef``: :func:`coefficient_terms` of ``arm``,
+    when already computed. ``M = S^T Ma S`` and ``H = S^T Ha`` are suffix sums of the
+    absolute-angle forms.
     """
     n = q.shape[0]
     sp, cp = relative_trig(q) if trig is None else trig
-    c = coefficient_terms(arm)
+    c = coefficient_terms(arm) if coef is None else coef
     thd2 = [x**2 for x in _prefix_sums([qd[i] for i in range(n)])]
     Ma = [[c[i][i] if i == j else c[i][j] * (cp[i] * cp[j] + sp[i] * sp[j]) for j in range(n)] for i in range(n)]
     Ha = [sum(c[i][j] * (sp[i] * cp[j] - cp[i] * sp[j]) * thd2[j] for j in range(n) if j != i) for i in range(n)]

@@ -27,8 +27,6 @@ from .errors import UserError
 from .integrator import rk4_step
 from .model import (
     Arm,
-    _prefix_sums,
-    _suffix_sums,
     coefficient_terms,
     endpoint,
     mass_and_bias,
@@ -129,7 +127,7 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
     # fusion of every output that needs them (a sine and a cosine each, every M and H entry)
     v, parts = materialize((v, [sincos_parts(q[j]) for j in range(1, n)]), token)
     trig = materialize(relative_trig(q, parts), token)
-    M, H = _mass_bias(scn.arm, coef[0], q, qd, trig)
+    M, H = mass_bias_terms(scn.arm, q, qd, trig, coef[0])
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque
         # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat),
@@ -143,14 +141,14 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         r = [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]]
         # the later stages have the passive row of M: the rest of it is computed for the solve only
-        M_all = (lambda: M) if full else (lambda: _mass_bias(scn.arm, coef[0], q, qd, trig)[0][:-1] + [M[-1]])
+        M_all = (lambda: M) if full else (lambda: mass_bias_terms(scn.arm, q, qd, trig, coef[0])[0][:-1] + [M[-1]])
         extra = C.when(
             flags.disturbed, lambda: materialize(solve_terms(M_all(), r), token), [jnp.zeros_like(qdd_p)] * n
         )
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
         M, H = materialize((M, H), token)
-        M_ctrl, H_ctrl = materialize(_mass_bias(scn.arm_ctrl, coef[1], q, qd, trig), token)
+        M_ctrl, H_ctrl = materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig, coef[1]), token)
         tau_a, _ = C.pfl(M_ctrl, H_ctrl, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         rhs = materialize([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]], token)
@@ -164,24 +162,6 @@ def _coefficients(scn: Scenario):
     if not HOIST_COEFFICIENTS:
         return None, None
     return coefficient_terms(scn.arm), None if scn.arm_ctrl is None else coefficient_terms(scn.arm_ctrl)
-
-
-def _mass_bias(arm: Arm, c, q, qd, trig):
-    """:func:`~pmlum_jax.model.mass_bias_terms` of ``arm`` at ``q, qd`` (``trig``: its
-    :func:`~pmlum_jax.model.relative_trig`), from the coefficients ``c`` of ``arm``
-    (:func:`~pmlum_jax.model.coefficient_terms`) computed once per rollout: the same arithmetic,
-    but XLA recomputed them (about 30 element-ops) in the fusion of every entry of M and H, every
-    RK4 stage. ``c`` None: ``mass_bias_terms`` itself. tests/test_events.py checks the bits."""
-    if c is None:
-        return mass_bias_terms(arm, q, qd, trig)
-    n = q.shape[0]
-    sp, cp = trig
-    thd2 = [x**2 for x in _prefix_sums([qd[i] for i in range(n)])]
-    Ma = [[c[i][i] if i == j else c[i][j] * (cp[i] * cp[j] + sp[i] * sp[j]) for j in range(n)] for i in range(n)]
-    Ha = [sum(c[i][j] * (sp[i] * cp[j] - cp[i] * sp[j]) * thd2[j] for j in range(n) if j != i) for i in range(n)]
-    R = [_suffix_sums(row) for row in Ma]
-    M = [_suffix_sums([R[i][col] for i in range(n)]) for col in range(n)]
-    return M, _suffix_sums(Ha)
 
 
 def _vector_field(t, x, *args):

@@ -93,19 +93,20 @@ def test_rows_of_rollout_batch_equal_their_single_runs(approach_lanes, barriers,
 
 
 def test_hoisted_coefficients_give_the_model_bits():
-    """simulation._mass_bias from the coefficients computed once per rollout gives the bits of
-    model.mass_bias_terms, at random states of every preset."""
+    """model.mass_bias_terms from coefficients computed apart (as the rollout does, once before
+    its loop) gives the bits of computing them inside, compiled, at random states of every preset."""
     from pmlum_jax.model import PRESETS, coefficient_terms, mass_bias_terms, relative_trig
 
+    inside = jax.jit(lambda arm, q, qd: mass_bias_terms(arm, q, qd, relative_trig(q)))
+    apart = jax.jit(lambda arm, c, q, qd: mass_bias_terms(arm, q, qd, relative_trig(q), c))
     rng = np.random.default_rng(5)
     for name in PRESETS:
         arm = pj.preset(name)
         n = arm.m.shape[0]
         q, qd = jnp.asarray(rng.normal(0, 3, (2, n, 256)))  # joints first: 256 states per entry
-        trig = relative_trig(q)
         for got, want in zip(
-            jax.tree.leaves(S._mass_bias(arm, coefficient_terms(arm), q, qd, trig)),
-            jax.tree.leaves(mass_bias_terms(arm, q, qd, trig)),
+            jax.tree.leaves(apart(arm, jax.jit(coefficient_terms)(arm), q, qd)),
+            jax.tree.leaves(inside(arm, q, qd)),
             strict=True,
         ):
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
