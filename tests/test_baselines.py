@@ -85,6 +85,7 @@ def _compare_hybrid(q0, qd0, n_steps, trig="libm", fn=bl.numba_hybrid, **ctrl):
     return met, got
 
 
+@pytest.mark.slow  # the bitwise Numba check below runs the same loop in the default set
 def test_numba_hybrid_matches_engine(states):
     """The bench's scenario (paper profile, sb_margin 0.3, link-m feedback), 150 s."""
     pytest.importorskip("numba")

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 CODE = (
     "import json, os; import pmlum_jax as pj; s = pj.host_settings(); "
     "s['XLA_FLAGS'] = os.environ.get('XLA_FLAGS', ''); print(json.dumps(s))"
@@ -61,25 +63,37 @@ def _entries(folder):
     return [p for p in folder.iterdir() if p.name.endswith("-cache")]
 
 
-def test_the_compilation_cache_across_processes(tmp_path):
-    """Four fresh processes on one cache folder: an entry written unbounded (as before the bound)
-    is loaded by the next process with the same bits; a bounded process still writes new
-    entries beside it (JAX's warning that it cannot is an error here); with room for one entry,
-    the next compilation evicts the least recently used."""
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """A cache folder after two fresh processes: the first wrote its entry unbounded (as
+    pmlum_jax did before the bound), the second, bounded, loaded it. (env, folder, entry, runs)."""
+    folder = tmp_path_factory.mktemp("cache") / "xla"
+    env = dict(__import__("os").environ, PMLUM_JAX_CACHE=str(folder))
+    env.pop("JAX_COMPILATION_CACHE_MAX_SIZE", None)
+    runs = [json.loads(_python(ROLLOUT, dict(env, JAX_COMPILATION_CACHE_MAX_SIZE="-1")))]
+    (first,) = _entries(folder)
+    runs.append(json.loads(_python(ROLLOUT, env, "-W", "error::UserWarning")))
+    return env, folder, first, runs
+
+
+def test_a_second_process_loads_the_compiled_rollout_from_the_cache(cache):
     from pmlum_jax.host import CACHE_MAX_BYTES
 
-    env = dict(__import__("os").environ, PMLUM_JAX_CACHE=str(tmp_path / "xla"))
-    env.pop("JAX_COMPILATION_CACHE_MAX_SIZE", None)
+    env, _, _, runs = cache
     assert _settings(env)["compilation_cache_max_size"] == CACHE_MAX_BYTES
-    runs = [json.loads(_python(ROLLOUT, dict(env, JAX_COMPILATION_CACHE_MAX_SIZE="-1")))]
-    (first,) = _entries(tmp_path / "xla")
-    runs.append(json.loads(_python(ROLLOUT, env, "-W", "error::UserWarning")))
     assert runs[0][0] == 0 and runs[1][0] >= 1  # compiled, then loaded
     assert runs[0][1] == runs[1][1]  # the same executable: the same bits
+
+
+@pytest.mark.slow  # two more processes that compile
+def test_a_bounded_cache_takes_new_entries_and_evicts_the_least_recently_used(cache):
+    """Beside an entry written unbounded, a bounded process still writes new entries (JAX's
+    warning that it cannot is an error here); with room for one, the next compilation evicts
+    the least recently used."""
+    env, folder, first, _ = cache
     _python(ROLLOUT.replace("rollout(scn, 20)", "rollout(scn, 21)"), env, "-W", "error::UserWarning")
-    assert len(_entries(tmp_path / "xla")) == 2
-    # room for one entry only: the next compilation (another step count) evicts both older ones
+    assert len(_entries(folder)) == 2
     bound = str(first.stat().st_size * 3 // 2)
     _python(ROLLOUT.replace("rollout(scn, 20)", "rollout(scn, 22)"), dict(env, JAX_COMPILATION_CACHE_MAX_SIZE=bound))
-    entries = _entries(tmp_path / "xla")
+    entries = _entries(folder)
     assert len(entries) == 1 and first not in entries
