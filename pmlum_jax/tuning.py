@@ -128,7 +128,10 @@ class Space:
         as ``tuned.toml`` writes them and :func:`compare` runs them."""
         out = {}
         for k, v in zip(self.knobs, self.x(z)[0]):
-            out[k.name] = k.start if abs(v - k.start) <= 1e-9 * abs(k.start) else float(f"{v:.6g}")
+            r = float(f"{v:.6g}")
+            if not k.lo < r < k.hi:  # rounding (or z far out) must not reach an interval's end, perhaps excluded
+                r = float(np.clip(v, np.nextafter(k.lo, k.hi), np.nextafter(k.hi, k.lo)))
+            out[k.name] = k.start if abs(v - k.start) <= 1e-9 * abs(k.start) else r
         return out
 
 
@@ -159,6 +162,14 @@ def make_space(d, names, ranges=None, pool=None) -> Space:
             raise UserError(f"'--range' {name}: not among the tuned options ({', '.join(names)})")
     pool = pool if pool is not None else Pool.draw(d, 1, d.seed)
     m = int(np.asarray(pool.batch.q0).shape[1]) - 1
+    gains = any(_knob_target(n, m)[0] in ("P", "D") for n in names)
+    for axis in ("profile", "preset", "case") if gains else ("profile",):
+        if axis in d.axes:  # each value of the axis sets the controller's values: no one start
+            raise UserError(f"'--tune': {d.source} sweeps '{axis}' as an axis; tune on one {axis} at a time")
+    for name in names:
+        param, link = _knob_target(name, m)
+        if link is not None and param in names:
+            raise UserError(f"'--tune' names both {param} (shared) and {name} (link {link + 1}): choose one")
     knobs = []
     for name in names:
         param, link = _knob_target(name, m)
@@ -265,7 +276,8 @@ def row_scores(met: dict, obj: Objective) -> np.ndarray:
     grade = np.array([GRADE[s] for s in STATUSES])[status]
     t = np.where(ok, np.asarray(met["t_converged"], float) / obj.t_final, obj.w_fail + grade)
     tau = np.asarray(met["max_abs_tau"], float)
-    return t + obj.w_tau * np.maximum(0.0, tau / obj.tau_max - 1.0)
+    excess = obj.w_tau * np.maximum(0.0, tau / obj.tau_max - 1.0)
+    return t + np.where(np.isfinite(excess), excess, obj.w_fail)  # a diverged row's NaN or inf: a failure's cost
 
 
 # --- running candidates --------------------------------------------------------------------
@@ -544,22 +556,29 @@ def run_method(
     bar = tqdm(
         total=s.iters, initial=trace.iterations, desc=f"tune {name}", unit="it", disable=not progress, leave=False
     )
+
+    def due(it):  # the iterations after which the validation rows are run
+        return it == 0 or it % s.check_every == 0 or it == s.iters
+
     try:
-        if not trace.checks:
-            check(method.center(), 0)
+        if due(trace.iterations) and (not trace.checks or trace.checks[-1][0] != trace.iterations):
+            check(method.center(), trace.iterations)  # the start, or a check an interrupt cut short
             save()
         while trace.iterations < s.iters:
             it = trace.iterations
             rng = np.random.default_rng([s.seed, METHODS.index(name), it])
             Z = method.ask(rng)
             F = ev.candidates(train, _rows_of(it, s.rows, len(train), s.seed), Z, obj)
-            trace.path.append(np.array(method.center()))
+            center = np.array(method.center())
             if name == "random" and F.min() < method.best_f:
                 method.best_f, method.best = float(F.min()), np.array(Z[int(np.argmin(F))])
-            trace.objective.append(method.tell(F))
-            if (it + 1) % s.check_every == 0 or it + 1 == s.iters:
+            f_mean = method.tell(F)
+            trace.path.append(center)
+            trace.objective.append(f_mean)
+            save()  # before the check: a resumed run runs a check that did not finish
+            if due(it + 1):
                 check(method.center(), it + 1)
-            save()
+                save()
             bar.update(1)
             bar.set_postfix(objective=f"{trace.objective[-1]:.4f}", best=f"{trace.best_f:.4f}")
     except KeyboardInterrupt:
@@ -660,6 +679,8 @@ def _toml_value(v) -> str:
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, (int, np.integer)):
         return str(int(v))
+    if math.isnan(float(v)):
+        raise ValueError("a tuned value is NaN")  # TOML's nan would not be read back as a parameter
     return repr(float(v)) if math.isfinite(float(v)) else ("inf" if v > 0 else "-inf")
 
 
@@ -834,9 +855,10 @@ def tune(
     for m in methods:
         ckpt = None if out is None else out / f"checkpoint_{m}.pkl"
 
-        def stop(trace, m=m):
+        def stop(trace, m=m):  # tuned.toml is the first method's: complete, or its best so far
             if out is not None:
-                write_toml(m, trace, "interrupted", out / "tuned.toml")
+                first = (traces[0].method, traces[0], "complete") if traces else (m, trace, "interrupted")
+                write_toml(*first, out / "tuned.toml")
 
         bound = tau_max if tau_max is not None or not traces else traces[0].tau_max
         obj = Objective(d.run.t_final, bound, w_tau, w_fail)

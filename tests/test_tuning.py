@@ -87,9 +87,17 @@ def test_space_stays_in_range_and_refuses_bad_names():
         (["eta1"], {"eta1": (0.2, 1.5)}, "outside the declared range"),
         (["q0_3"], None, "not a controller option"),
         (["dob_tau"], {"dob_tau": (0.6, 2.0)}, "outside its interval"),
+        (["P", "P_1"], None, "both P"),
+        (["P_1", "P"], None, "both P"),
     ):
         with pytest.raises(ValueError, match=msg):
             T.make_space(d, names, ranges, pool)
+    profiles = load_definition(dict(TINY, axes=dict(TINY["axes"], profile={"values": ["paper", "robust"]})))
+    with pytest.raises(ValueError, match="sweeps 'profile' as an axis"):
+        T.make_space(profiles, ["eta1"])
+    # a point far out, or a value rounded to 6 digits, stays inside an interval open at its end
+    eta = T.make_space(d, ["eta2"], None, pool)
+    assert eta.knobs[0].hi == 1.0 and 0 < eta.values(np.array([80.0]))["eta2"] < 1
 
 
 def test_row_scores():
@@ -100,6 +108,9 @@ def test_row_scores():
     )
     s = T.row_scores(met, T.Objective(t_final=200.0, tau_max=2.0))
     np.testing.assert_allclose(s, [0.25, 0.5 + 0.5, 3.5, 3.0, 4.0])
+    met["max_abs_tau"] = np.array([1.0, np.nan, np.inf, 5.0, 1.0])  # diverged rows: a failure's cost, finite
+    s = T.row_scores(met, T.Objective(t_final=200.0, tau_max=2.0))
+    np.testing.assert_allclose(s, [0.25, 0.5 + 3.0, 3.5 + 3.0, 3.0 + 1.5, 4.0])
 
 
 @pytest.fixture(scope="module")
@@ -235,3 +246,29 @@ def test_interrupt_writes_best_so_far_and_resumes(interrupt, status, word, tiny_
     assert main(args) == 0
     assert len(done) == 3  # resumed at iteration 3 of 6
     assert read_toml(tmp_path / "o" / "tuned.toml")["tuning"]["status"] == "complete"
+
+
+def test_a_check_cut_short_is_run_on_resume(tiny_file, tmp_path, capsys, monkeypatch):
+    """An interrupt during a validation check (the slow part of an iteration): the resumed run
+    runs that check first, so every due check is in the record."""
+    import pandas as pd
+
+    args = ["tune", str(tiny_file), "--tune", "eta2", "--iters", "4", "--train-rows", "16", "--rows", "4"]
+    args += ["--pairs", "2", "--check-every", "2", "--check-rows", "16", "--held-out-rows", "16"]
+    args += ["--out", str(tmp_path / "o"), "--no-progress"]
+    real, checks = T.Evaluator.run, []
+
+    def cut(self, pool, idx, X=None):
+        if X is not None and np.all(X == X[0]):  # one point on every row: a check
+            checks.append(1)
+            if len(checks) == 2:  # the check after iteration 2 (the first is the start's)
+                raise KeyboardInterrupt
+        return real(self, pool, idx, X)
+
+    monkeypatch.setattr(T.Evaluator, "run", cut)
+    assert main(args) == 130
+    capsys.readouterr()
+    monkeypatch.setattr(T.Evaluator, "run", real)
+    assert main(args) == 0
+    checks = pd.read_csv(tmp_path / "o" / "checks.csv")
+    assert list(checks["iteration"]) == [0, 2, 4]

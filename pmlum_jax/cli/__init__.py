@@ -16,6 +16,7 @@ import argparse
 import os
 import signal
 import sys
+import threading
 
 from ..errors import Terminated
 from . import report, roa, simulate, sweep, tune
@@ -33,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _terminate(signum, frame):
     """SIGTERM raises where the command is, so it stops as on Ctrl-C (a command that re-raises
-    its own ``KeyboardInterrupt`` keeps the ``Terminated`` as its context)."""
+    its own ``KeyboardInterrupt`` keeps the ``Terminated`` as its context); a second SIGTERM
+    does not cut short the clean-up of the first."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise Terminated()
 
 
@@ -43,7 +46,8 @@ def main(argv=None):
     closed early, e.g. piped into ``head``)."""
     parser = build_parser()
     a = parser.parse_args(argv)
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    main_thread = threading.current_thread() is threading.main_thread()  # signals are the main thread's
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         a.func(a)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
@@ -62,5 +66,6 @@ def main(argv=None):
         print(f"pmlum: error: {e}", file=sys.stderr)
         return 2
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     return 0

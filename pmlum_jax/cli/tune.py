@@ -76,9 +76,9 @@ def cmd_tune(a):
             command=command,
         )
     except KeyboardInterrupt:
-        raise KeyboardInterrupt(
-            f"best parameters so far in {out / 'tuned.toml'} (marked interrupted); re-run the same command to resume"
-        ) from None
+        toml = out / "tuned.toml"
+        saved = f"best parameters so far in {toml}" if toml.exists() else "no parameters tuned yet"
+        raise KeyboardInterrupt(f"{saved}; re-run the same command to resume") from None
     print(f"tuned {', '.join(a.tune)} on {d.source} in {time.perf_counter() - t0:.0f} s")
     print(res["table"].to_markdown(index=False, floatfmt=".4g"))
     for m, v in res["values"].items():

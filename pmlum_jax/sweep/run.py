@@ -584,7 +584,7 @@ def dry_run(d: SweepDefinition) -> str:
     return (
         f"{d.source}: {len(rows)} rows ({', '.join(d.axes) or 'no axes'}), "
         f"{len(chunks)} chunks of {size} rows (<= {d.run.chunk_size}), {n_steps} steps of "
-        f"{d.run.dt} s each; estimated {est:.2g} s here ({rate:.2g} trajectory-steps/s, compile "
+        f"{d.run.dt} s each; estimated {est:.{1 if est < 100 else 0}f} s here ({rate:.2g} trajectory-steps/s, compile "
         f"{' + '.join(f'{c:.1f}' for c in compile_s)} s for {len(by_links)} link "
         f"count{'s' if len(by_links) > 1 else ''}; from {', '.join(dict.fromkeys(sources))})"
     )
