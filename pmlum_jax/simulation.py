@@ -205,10 +205,24 @@ def _init(scn: Scenario) -> Carry:
     nan = jnp.full_like(scn.dt, jnp.nan)
     zero_i = jnp.zeros((), jnp.int32)
     st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt))
+    q20, v0, q2d = scn.q0[-1], scn.qd0[-1], scn.q_d[-1]
+    steer = (scn.steer_start > 0) & C.s_b(q20, v0, q2d)
+    # Rows that do not start steering get a start inside S_b (near q2d, moving towards it) in
+    # the unselected branch, so that its period and amplitude stay finite: otherwise their
+    # inf and NaN (v0 = 0, say) reach the gradients through the select. Selected values are as before.
+    one = jnp.ones_like(v0)  # typed: Python constants would make the select float64
+    side = jnp.where(jnp.sin(2 * q2d) > 0, -one, one)
+    safe = 0.01 * side
     started = C.start_cycle(
-        controller_arm(scn), scn.ctrl, st, jnp.zeros_like(scn.dt), scn.q0[-1], scn.qd0[-1], scn.q_d[-1], scn.dt
+        controller_arm(scn),
+        scn.ctrl,
+        st,
+        jnp.zeros_like(scn.dt),
+        jnp.where(steer, q20, q2d - safe),
+        jnp.where(steer, v0, safe),
+        q2d,
+        scn.dt,
     )
-    steer = (scn.steer_start > 0) & C.s_b(scn.q0[-1], scn.qd0[-1], scn.q_d[-1])
     st = C.SteerState(*(jnp.where(steer, a, b) for a, b in zip(started, st)))
     t_sw = jnp.where(steer, 0.0, nan)
     m = scn.q0.shape[0] - 1

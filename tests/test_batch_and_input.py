@@ -134,3 +134,22 @@ def test_a_sweep_compiles_once_per_shape():
     assert len(df) == 12 and _rollout_batch._cache_size() == before + 1
     run_sweep(dict(definition, seed=1), progress=False)  # other data, same shapes: no new trace
     assert _rollout_batch._cache_size() == before + 1
+
+
+def test_rollout_gradient_is_finite_and_matches_central_differences():
+    """The rollout is differentiable in every initial angle (the PL's too: rows that do not start
+    steering at t = 0 must not leak the NaN of a cycle never started into the gradient)."""
+    import jax
+
+    from pmlum_jax.simulation import rollout
+
+    scn = pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], [1.4290, -1.0792, -1.8458], dt=0.01, profile="robust")
+
+    def f(q0):
+        return rollout(scn._replace(q0=q0), 300)[0]["final_endpoint_error"]
+
+    g = np.asarray(jax.grad(f)(scn.q0))
+    h = 1e-6
+    fd = np.array([(f(scn.q0 + h * e) - f(scn.q0 - h * e)) / (2 * h) for e in np.eye(3)])
+    assert np.all(np.isfinite(g)) and np.all(np.abs(fd) > 1e-3)
+    np.testing.assert_allclose(g, fd, rtol=1e-6)
