@@ -31,7 +31,7 @@ def lagrangian_dynamics(arm, q, qd, tau):
     return M, H, jnp.linalg.solve(M, tau - H)
 
 
-@pytest.mark.parametrize("n", [2, 3] + [pytest.param(n, marks=pytest.mark.slow) for n in (4, 5, 6)])
+@pytest.mark.parametrize("n", [3] + [pytest.param(n, marks=pytest.mark.slow) for n in (2, 4, 5, 6)])
 def test_forward_dynamics_matches_lagrangian_autodiff(n):
     rng = np.random.default_rng(n)
     for _ in range(5):
