@@ -136,6 +136,7 @@ def test_a_sweep_compiles_once_per_shape():
     assert _rollout_batch._cache_size() == before + 1
 
 
+@pytest.mark.slow  # the reverse-mode rollout compiles for about 20 s
 def test_rollout_gradient_is_finite_and_matches_central_differences():
     """The rollout is differentiable in every initial angle (the PL's too: rows that do not start
     steering at t = 0 must not leak the NaN of a cycle never started into the gradient)."""
