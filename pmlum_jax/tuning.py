@@ -227,10 +227,6 @@ def reseeded(d, seed: int, n_rows: int):
     return dataclasses.replace(d, seed=int(seed), run=dataclasses.replace(d.run, samples=samples), _bases={})
 
 
-def random_axes(d) -> list[str]:
-    return [k for k, a in d.axes.items() if a.kind != "grid"]
-
-
 @dataclasses.dataclass
 class Pool:
     """Rows of a sweep and their stacked scenario (NumPy leaves, one row per trajectory)."""
@@ -798,7 +794,7 @@ def tune(
     s = settings or Settings()
     s.check()
     d = load_definition(definition)
-    if not random_axes(d):
+    if not d.random_axes:
         raise UserError(f"{d.source}: has no random axes (uniform or normal): no rows to hold out")
     if tau_max is not None and not (math.isfinite(tau_max) and tau_max > 0):
         raise UserError(f"'--tau-max' must be a finite torque > 0 N m, got {tau_max:g}")

@@ -32,7 +32,7 @@ def check_args(a):
     import math
 
     from ..sweep import load_definition
-    from ..tuning import METHODS, Pool, make_space, parse_range, random_axes
+    from ..tuning import METHODS, Pool, make_space, parse_range
 
     s = _settings(a)
     s.check()
@@ -46,7 +46,7 @@ def check_args(a):
         raise UserError(f"'--w-fail' must be a finite number >= 1, got {a.w_fail:g}")
     methods = METHODS if a.method == "all" else (a.method,)
     d = load_definition(a.file)
-    if not random_axes(d):
+    if not d.random_axes:
         raise UserError(f"{a.file}: has no random axes (uniform or normal): no rows to hold out")
     ranges = dict(parse_range(r) for r in a.range or ())
     make_space(d, a.tune, ranges, Pool.draw(d, 1, d.seed + 1))

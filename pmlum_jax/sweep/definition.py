@@ -133,6 +133,11 @@ class SweepDefinition:
         """The same definition with other run settings (e.g. ``chunk_size``)."""
         return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes), _bases={})
 
+    @property
+    def random_axes(self) -> list[str]:
+        """The axes drawn per row (``uniform``, ``normal``), in their order."""
+        return [k for k, a in self.axes.items() if a.kind != "grid"]
+
     @functools.cached_property
     def rows(self) -> pd.DataFrame:
         """One row per trajectory (:func:`pmlum_jax.sweep.rows.build_rows`)."""

@@ -66,7 +66,7 @@ def build_rows(d: SweepDefinition) -> pd.DataFrame:
     for name, v in cols.items():
         col = np.repeat(v, samples)
         frame[name] = col if name in CATEGORICAL else col.astype(float)
-    random_axes = [k for k, v in d.axes.items() if v.kind != "grid"]
+    random_axes = d.random_axes
     if random_axes:
         draws = row_draws(
             jax.random.PRNGKey(d.seed),
