@@ -15,7 +15,7 @@ import numpy as np
 
 from .model import Arm, mass_bias_terms, pvp_params
 from .params import ControlParams
-from .trig import sincos
+from .trig import from_parts, sincos, sincos_parts
 
 STAGE1, STEER, DONE, APPROACH = 0, 1, 2, 3
 APPROACH_SIN_MIN = 0.25  # floor on |sin 2q| in the approach amplitude (docs/method.md §7.2)
@@ -150,41 +150,56 @@ def steering_amplitude(cp: ControlParams, N, T, q20, v0):
     return jnp.minimum(A, cp.A_max)
 
 
-def steering_input(A, T, s, s_piece=None):
+def steering_input(A, T, s, s_piece=None, barrier=None):
     """Input ``u`` (eq. 33) at time ``s`` into a cycle, with its first and second integrals.
 
     Returns ``(u, int u, int int u)``: the planned acceleration, velocity and displacement of
     link m. All three vanish outside ``[0, T)``; both integrals are zero at ``T/2`` and ``T``.
     ``s_piece`` (default ``s``) selects the half-cycle; an integrator passes its step's
-    midpoint so that every RK4 stage of a step sees the same smooth piece of ``u``.
+    midpoint so that every RK4 stage of a step sees the same smooth piece of ``u``. ``s`` a
+    tuple of times (one ``s_piece``): a tuple of triples, sharing the work that does not
+    depend on the time. ``barrier``: a function the shared terms pass through (the batched
+    step's fusion barrier; the result is the same).
     """
-    s_piece = s if s_piece is None else s_piece
+    times = s if isinstance(s, tuple) else (s,)
+    s_piece = times[0] if s_piece is None else s_piece
     w = 4 * jnp.pi / T
     one = jnp.ones_like(A)  # typed: Python constants would make the select float64
     sign = jnp.where(s_piece < T / 2, one, -one) * ((s_piece >= 0) & (s_piece < T))
-    sin, cos = sincos(w * s)
-    return sign * A * cos, sign * A / w * sin, sign * A / w**2 * (1 - cos)
+    sA = sign * A
+    terms = (sA, sA / w, sA / w**2, [sincos_parts(w * x) for x in times])
+    sA, sA_w, sA_w2, parts = terms if barrier is None else barrier(terms)
+    out = tuple((sA * cos, sA_w * sin, sA_w2 * (1 - cos)) for sin, cos in (from_parts(*p) for p in parts))
+    return out if isinstance(s, tuple) else out[0]
 
 
-def active_accel(cp: ControlParams, st: SteerState, t, q, qd, q_d, t_piece=None, steering=True):
+def cycle_input(st: SteerState, t, t_piece, barrier=None):
+    """``(u, int u, int int u)`` of :func:`steering_input` for the current cycle of ``st``
+    at time ``t`` (``t_piece``: the time that selects the half-cycle; ``t`` a tuple: a tuple
+    of triples)."""
+    s = tuple(x - st.t_c for x in t) if isinstance(t, tuple) else t - st.t_c
+    return steering_input(st.A, st.T, s, t_piece - st.t_c, barrier)
+
+
+def active_accel(cp: ControlParams, st: SteerState, q, qd, q_d, plan=None, steering=True):
     """Active accelerations commanded in mode ``st.mode``: a list of m scalars.
 
     STAGE1 and DONE: eq. 16 on all active links. STEER and APPROACH: links 0..m-2 held by
     eq. 16, link m-1 follows ``u(t)`` (eq. 33), plus PD feedback around its planned path
-    when ``link_m_feedback``. ``t_piece``: see :func:`steering_input`. ``steering`` False
-    promises that no trajectory of the batch is in a cycle, so that ``u`` is not evaluated
-    (a batch-level flag; the result is the same).
+    when ``link_m_feedback``. ``plan``: :func:`cycle_input` at this time (it depends on the
+    time only, so an integrator computes it once per stage time); None: eq. 16 only.
+    ``steering`` False promises that no trajectory of the batch is in a cycle (a
+    batch-level flag; the result is the same).
     """
     v = stage1_accel(cp, q, qd, q_d)
-    t_piece = t if t_piece is None else t_piece
     m = q.shape[0] - 1
 
-    def cycle_input():
-        u, u1, u2 = steering_input(st.A, st.T, t - st.t_c, t_piece - st.t_c)
+    def follow():
+        u, u1, u2 = plan
         fb = cp.link_m_feedback * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
         return jnp.where((st.mode == STEER) | (st.mode == APPROACH), u + fb, v[m - 1])
 
-    last = when(steering, cycle_input, v[m - 1])
+    last = when(False if plan is None else steering, follow, v[m - 1])
     return [v[j] for j in range(m - 1)] + [last]
 
 

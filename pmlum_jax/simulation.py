@@ -77,11 +77,8 @@ class Carry(NamedTuple):
     T_first: jnp.ndarray
     pl_cycle1: jnp.ndarray  # PL (angle, velocity) at the end of the first cycle
     diverged: jnp.ndarray
-    d_hat: jnp.ndarray  # disturbance-observer estimate on the active joints (m,), N m
-    qd_prev: jnp.ndarray  # active velocities at the previous step start (m,)
-    v_prev: jnp.ndarray  # active accelerations commanded there (m,)
-    S_prev: jnp.ndarray  # the active inertia there (m, m), controllers.schur_active
-    Mp_prev: jnp.ndarray  # the passive row of the controller's M there (n,)
+    d_hat: jnp.ndarray  # disturbance-observer estimate on the active joints (m,), N m, for the next step
+    Mp_prev: jnp.ndarray  # the passive row of the controller's M at the previous step start (n,)
 
 
 def materialize(tree, token):
@@ -109,7 +106,7 @@ class Flags(NamedTuple):
     observing: jnp.ndarray  # some trajectory runs the disturbance observer (dob_tau > 0)
 
 
-def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags: Flags, coef, full=True):
+def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: Flags, coef, full=True):
     """Closed loop at one state: ``(qdd, tau_a, v, M_ctrl)``.
 
     ``v`` are the commanded active accelerations, ``tau_a`` the PFL torques that realise them
@@ -117,10 +114,11 @@ def _dynamics(t, x, scn: Scenario, st: C.SteerState, d_hat, t_mid, token, flags:
     controller's mass matrix (nested lists). ``full`` False: only ``qdd`` will be used (the
     RK4 stages after the first), so with the exact model only the passive row of ``M`` and
     ``H`` is computed, and all of ``M`` only in the branch that adds a disturbance.
-    ``coef``: :func:`_coefficients` of the scenario.
+    ``coef``: :func:`_coefficients` of the scenario; ``plan``: the cycle's input at ``t``
+    (:func:`controllers.cycle_input`).
     """
     q, qd = x
-    v = C.active_accel(scn.ctrl, st, t, q, qd, scn.q_d, t_mid, flags.steering)
+    v = C.active_accel(scn.ctrl, st, q, qd, scn.q_d, plan, flags.steering)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     n = q.shape[0]
     # the kernel polynomials once, then the orientations once: XLA would repeat both in the
@@ -226,7 +224,6 @@ def _init(scn: Scenario) -> Carry:
     st = C.SteerState(*(jnp.where(steer, a, b) for a, b in zip(started, st)))
     t_sw = jnp.where(steer, 0.0, nan)
     m = scn.q0.shape[0] - 1
-    zeros = jnp.zeros(m, scn.dt.dtype)
     return Carry(
         scn.q0,
         scn.qd0,
@@ -240,10 +237,7 @@ def _init(scn: Scenario) -> Carry:
         st.T,
         jnp.full(2, nan, scn.dt.dtype),
         jnp.zeros((), bool),
-        zeros,
-        zeros,
-        zeros,
-        jnp.zeros((m, m), scn.dt.dtype),
+        jnp.zeros(m, scn.dt.dtype),
         mass_and_bias(controller_arm(scn), scn.q0, scn.qd0)[0][-1],
     )
 
@@ -315,18 +309,17 @@ def _cycling(st: C.SteerState):
     return (st.mode == C.STEER) | (st.mode == C.APPROACH)
 
 
-def _observe(scn: Scenario, c: Carry, k):
-    """The observer's estimate after the last step: it compares that step's change of
-    velocity with what the law asked for (:func:`controllers.observer_update`). It learns only
-    on a step run with the links held (STAGE1, DONE), where the law is eq. 16 on every active
-    link: the steering input is not evaluated (the result is the same)."""
-    dt = scn.dt
-    t = k * dt
-    v_end = jnp.stack(C.active_accel(scn.ctrl, c.steer, t, c.q, c.qd, scn.q_d, t - dt / 2, False))
-    m = v_end.shape[0]
-    S = [[c.S_prev[i, j] for j in range(m)] for i in range(m)]
-    updated = C.observer_update(scn.ctrl, c.steer, c.d_hat, S, c.qd_prev, c.qd[:m], c.v_prev, v_end, dt)
-    return jnp.where(k > 0, updated, c.d_hat)
+def _observe(scn: Scenario, st: C.SteerState, d_hat, M_ctrl, qd_a0, v0, new: Carry):
+    """The observer's estimate after a step run in mode ``st`` from active velocities
+    ``qd_a0`` with commanded accelerations ``v0`` (and the controller's mass matrix
+    ``M_ctrl``) to the state of ``new``: it compares the change of velocity with what the
+    law asked for (:func:`controllers.observer_update`). It learns only on a step run with
+    the links held (STAGE1, DONE), where the law is eq. 16 on every active link: the
+    steering input is not evaluated at the step end (the result is the same)."""
+    m = qd_a0.shape[0]
+    v_end = C.active_accel(scn.ctrl, st, new.q, new.qd, scn.q_d)
+    S = C.schur_active(M_ctrl)
+    return C.observer_update(scn.ctrl, st, d_hat, S, qd_a0, new.qd[:m], jnp.stack(v0), jnp.stack(v_end), scn.dt)
 
 
 def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
@@ -339,8 +332,6 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     t = k * scn.dt
     cp, arm = scn.ctrl, controller_arm(scn)
     ev = jax.vmap(_state_events)(scn, c, t)
-    observing = _any(cp.dob_tau > 0)
-    d_hat = C.when(observing, lambda: jax.vmap(_observe, (0, 0, None))(scn, c, k), c.d_hat)
     approaching = False if APPROACH_LANES else _any(cp.approach > 0)
     events = jax.vmap(C.mode_events, (0,) * 9 + (None,))(
         arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
@@ -364,15 +355,15 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     )
     flags = Flags(
         steering=_any(_cycling(st)),
-        disturbed=_any(scn.dist != 0) | _any(d_hat != 0),
-        observing=observing,
+        disturbed=_any(scn.dist != 0) | _any(c.d_hat != 0),
+        observing=_any(cp.dob_tau > 0),
     )
-    return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, 0, None, None, 0))(
-        scn, c, ev, st, d_hat, k, flags, coef
+    return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, None, None, 0))(
+        scn, c, ev, st, k, flags, coef
     )
 
 
-def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, flags: Flags, coef, *, record, token):
+def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Flags, coef, *, record, token):
     """One trajectory: metrics of the step and one RK4 step in the new mode ``st``.
 
     Everything but the new ``(q, qd)`` depends only on the state at the start of the step:
@@ -388,11 +379,20 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, fla
     late = t - c.steer.t_c - c.steer.T
     first_end = (c.steer.mode == C.STEER) & (c.steer.n_cycles == 1) & (late >= -1e-6 * dt)
     pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
+    # the cycle's input at the three stage times, once (every stage selects the half-cycle by the midpoint)
     t_mid = t + dt / 2
+    zero = jnp.zeros_like(t)
+    plans = C.when(
+        flags.steering,
+        lambda: materialize(C.cycle_input(st, (t, t_mid, t + dt), t_mid, partial(materialize, token=token)), token),
+        ((zero, zero, zero),) * 3,
+    )
     # the first RK4 stage is the state at the step start: it also gives the applied torque
-    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), scn, st, d_hat, t_mid, token, flags, coef)
+    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), plans[0], scn, st, c.d_hat, token, flags, coef)
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
-    q, qd = rk4_step(_vector_field, t, (c.q, c.qd), dt, scn, st, d_hat, t_mid, token, flags, coef, k1=(c.qd, qdd))
+    q, qd = rk4_step(
+        _vector_field, t, (c.q, c.qd), dt, scn, st, c.d_hat, token, flags, coef, k1=(c.qd, qdd), inputs=plans
+    )
     new = ev._replace(
         q=jnp.where(bad, c.q, q),
         qd=jnp.where(bad, c.qd, qd),
@@ -402,11 +402,10 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, d_hat, k, fla
         A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
         T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
-        d_hat=d_hat,
-        qd_prev=c.qd[:m],
-        v_prev=jnp.stack(v),
-        S_prev=C.when(flags.observing, lambda: jnp.stack([jnp.stack(r) for r in C.schur_active(M_ctrl)]), c.S_prev),
         Mp_prev=jnp.stack(M_ctrl[-1]),
+    )
+    new = new._replace(
+        d_hat=C.when(flags.observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat)
     )
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
     return new, out
