@@ -268,7 +268,7 @@ def approach_period(cp: ControlParams, v):
     return jnp.minimum(cp.approach_T, (jnp.pi / 4) / jnp.maximum(jnp.abs(v), 1e-12))
 
 
-def approach_push(cp: ControlParams, q2, v, q2d, barrier=None):
+def approach_push(cp: ControlParams, q2, v, q2d, sb=None, barrier=None):
     """Whether to run an approach cycle now, and the velocity change it aims for (§7.2).
 
     ``E`` is the S_b entry edge (+-pi/2) and ``d`` the direction S_b needs (from E toward
@@ -283,8 +283,9 @@ def approach_push(cp: ControlParams, q2, v, q2d, barrier=None):
     along ``-d`` slower than ``approach_v``. A cycle starts only with room for it in the
     quadrant and, unless the PL is almost at rest, away from the quadrant edges
     (``|sin 2q| >= APPROACH_SIN_MIN``), where a cycle can do little. Returns ``(push, dv)``.
-    ``barrier``: a function the terms both outputs share pass through (the batched step's
-    fusion barrier; the result is the same).
+    ``sb``: :func:`s_b` of the PL state when already computed (:class:`ModeEvents`). ``barrier``: a
+    function the terms both outputs share pass through (the batched step's fusion barrier;
+    the result is the same).
     """
     q2, q2d = wrap(q2), wrap(q2d)
     half, one = jnp.asarray(jnp.pi / 2, q2.dtype), jnp.ones_like(q2)
@@ -299,7 +300,8 @@ def approach_push(cp: ControlParams, q2, v, q2d, barrier=None):
     coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
     coast_on = (vd >= va / 2) | (_to_quadrant_edge(q2, d) <= cp.approach_wait * vd)
     forward = jnp.where(feeder, vd < va, fast)  # aim at +approach_v along d
-    backward = ~feeder & ~fast & jnp.where(vd > 0, ~jnp.where(s_b(q2, v, q2d), coast_q2d, coast_on), -vd < va)
+    sb = s_b(q2, v, q2d) if sb is None else sb
+    backward = ~feeder & ~fast & jnp.where(vd > 0, ~jnp.where(sb, coast_q2d, coast_on), -vd < va)
     room = (v == 0) | (_to_quadrant_edge(q2, jnp.sign(v)) >= jnp.abs(v) * approach_period(cp, v))
     effective = (jnp.abs(s2) >= APPROACH_SIN_MIN) | (jnp.abs(v) < va / 10)  # not at an edge, or stalled
     return (forward | backward) & room & effective, jnp.where(forward, d, -d) * va - v
@@ -339,6 +341,7 @@ class ModeEvents(NamedTuple):
 
     q2: jnp.ndarray  # the PL angle and velocity it is judged by (:func:`settled_pl`)
     v: jnp.ndarray
+    sb: jnp.ndarray  # S_b holds for them (no margin)
     ask: jnp.ndarray  # STAGE1 with S_a, no switch, approach on: approach_push decides on a cycle
     dv: jnp.ndarray  # velocity change an approach cycle aims for (:func:`approach_push`)
     learn: jnp.ndarray  # a steering cycle ended: update the learned gain
@@ -375,13 +378,14 @@ def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
     ask = (st.mode == STAGE1) & sa & ~switch & approach_on
-    push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d), (jnp.zeros((), bool), jnp.zeros_like(v)))
+    push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d, sb), (jnp.zeros((), bool), jnp.zeros_like(v)))
     steer_end = cycle_end & (st.mode == STEER)
     at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
     drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
     return ModeEvents(
         q2=q2,
         v=v,
+        sb=sb,
         ask=ask,
         dv=dv,
         learn=steer_end,

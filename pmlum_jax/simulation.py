@@ -346,6 +346,7 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
             events.q2,
             events.v,
             scn.q_d[:, -1],
+            events.sb,
             token=token,
             lanes=APPROACH_LANES,
         )
