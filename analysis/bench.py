@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -41,7 +42,7 @@ import pandas as pd
 
 from pmlum_jax import simulation
 from pmlum_jax.cases import PAPER, paper_case
-from pmlum_jax.host import SMALL_LOOP_BYTES
+from pmlum_jax.host import SMALL_LOOP_BYTES, host_settings
 from pmlum_jax.model import mass_and_bias, preset
 from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_batch
 from pmlum_jax.sweep import load_definition, run_sweep
@@ -216,12 +217,17 @@ except ImportError:
     pass
 
 
+def _single_scenario(dt: float):
+    """The paper's AAP1 case A at step ``dt``."""
+    c = paper_case("AAP1", "A")
+    c.pop("meta")
+    return make_scenario(c.pop("arm"), c.pop("q0"), c.pop("q_d"), **c, dt=dt)
+
+
 def bench_single(t_final: float = 150.0, dt: float = 1e-3, repeats: int = 3) -> dict:
     """One paper AAP1 case A run (metrics only): compile s (first call minus the median run)
     and median run s."""
-    c = paper_case("AAP1", "A")
-    c.pop("meta")
-    scn = make_scenario(c.pop("arm"), c.pop("q0"), c.pop("q_d"), **c, dt=dt)
+    scn = _single_scenario(dt)
     n = n_steps_for(t_final, dt)
     first, runs = _timed(lambda: jax.block_until_ready(rollout(scn, n)), repeats)
     run_s = float(np.median(runs))
@@ -451,6 +457,78 @@ def _fresh(code: str, flags: str | None = None, cache: str = "0") -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _compile_split_probe(batch: int, n_steps: int) -> dict:
+    """In this process (empty caches): seconds to trace, lower and compile (XLA) the batch-``batch``
+    rollout of :func:`_scenarios` and the single 150 s run at dt 1 ms (jax's staged API)."""
+    out = {}
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("rows",))
+    batch_scn = simulation._pad_rows(_scenarios(batch, jnp.float64), (-batch) % len(jax.devices()))
+    single = _single_scenario(1e-3)
+    for name, fn, args in (
+        (
+            f"rollout_batch, batch {batch}",
+            simulation._rollout_batch,
+            (batch_scn, n_steps, False, jnp.ones((), jnp.int32), mesh),
+        ),
+        ("rollout, one 150 s run at dt 1 ms", rollout, (single, 150_000)),
+    ):
+        t0 = time.perf_counter()
+        traced = fn.trace(*args)
+        t1 = time.perf_counter()
+        lowered = traced.lower()
+        t2 = time.perf_counter()
+        lowered.compile()
+        out[name] = dict(trace_s=t1 - t0, lower_s=t2 - t1, xla_s=time.perf_counter() - t2)
+    return out
+
+
+def _hlo_pass_seconds(log: str) -> dict:
+    """Per module, the seconds from its first to its last HLO-pass line of an XLA log written
+    with ``TF_CPP_VMODULE=hlo_pass_pipeline=1`` (one compile after another)."""
+    spans, module = {}, None
+    for line in log.splitlines():
+        m = re.match(r"I\d{4} (\d+):(\d+):([\d.]+) .*hlo_pass_pipeline", line)
+        if not m:
+            continue
+        name = re.search(r"on module (\S+):", line)
+        module = name.group(1) if name else module
+        t = 3600 * int(m.group(1)) + 60 * int(m.group(2)) + float(m.group(3))
+        first, _ = spans.get(module, (t, t))
+        spans[module] = (first, t)
+    return {k: b - a for k, (a, b) in spans.items()}
+
+
+def bench_compile_split(batch: int, n_steps: int) -> pd.DataFrame:
+    """Where a cold compile goes: tracing, lowering, XLA's HLO passes and its backend (buffer
+    assignment, LLVM IR emission, LLVM's optimisation at its default level and machine code), each
+    function compiled in a fresh process with an empty cache. The HLO passes are timed from XLA's
+    log of them; a second fresh process with ``--xla_backend_optimization_level=0`` gives the XLA
+    compile without LLVM's optimisation (whose code runs several times slower)."""
+    code = f"{_PRINT}(b._compile_split_probe({batch}, {n_steps})))"
+    shipped = " ".join(f for f in host_settings()["xla_flags_added"] if "device_count" not in f)
+    env = dict(os.environ, PMLUM_JAX_CACHE="0", TF_CPP_MIN_LOG_LEVEL="0", TF_CPP_VMODULE="hlo_pass_pipeline=1")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT, env=env)
+    times = json.loads(run.stdout.strip().splitlines()[-1])
+    hlo_s = _hlo_pass_seconds(run.stderr)
+    modules = {n: s for n, s in hlo_s.items() if "rollout" in n}
+    o0 = _fresh(code, f"{shipped} --xla_backend_optimization_level=0")
+    rows = []
+    for (name, t), hlo_passes in zip(times.items(), [modules.get("jit__rollout_batch"), modules.get("jit_rollout")]):
+        hp = float("nan") if hlo_passes is None else hlo_passes
+        rows.append(
+            {
+                "function": name,
+                "trace s": t["trace_s"],
+                "lower s": t["lower_s"],
+                "XLA HLO passes s": hp,
+                "XLA backend s (IR, LLVM, machine code)": t["xla_s"] - hp,
+                "total s": t["trace_s"] + t["lower_s"] + t["xla_s"],
+                "XLA s at LLVM level 0": o0[name]["xla_s"],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def bench_settings(batch: int, n_steps: int, repeats: int) -> pd.DataFrame:
     """What the process-wide settings of ``pmlum_jax/host.py`` cost or buy: :func:`_settings_probe`
     in a fresh process per entry of :data:`SETTINGS`."""
@@ -573,6 +651,7 @@ def _run(quick: bool, repeats: int) -> tuple[pd.DataFrame, dict]:
         paper = bench_levers(4096, steps, 2 * repeats + 1)
         extra["levers"] = pd.concat([paper, tiles, robust], ignore_index=True)
         extra["settings"] = bench_settings(4096, steps, repeats)
+        extra["compile split"] = bench_compile_split(4096, steps)
         extra["cache"] = bench_cache(4096, steps, 10_000, 150.0)
         extra["peak RSS of a 100000-row sweep: MB"] = peak_memory_mb(100_000)
     else:
@@ -685,7 +764,9 @@ def main(argv=None) -> dict:
         )
     if not a.quick:
         lines += ["", "## Against the targets of the performance issue", "", md(targets(df, extra)), ""]
-    tables = {k: extra.pop(k) for k in ("turns", "levers", "settings", "cache", "step cost") if k in extra}
+    tables = {
+        k: extra.pop(k) for k in ("turns", "levers", "settings", "compile split", "cache", "step cost") if k in extra
+    }
     lines += [f"- {k}: {_v(v)}" for k, v in extra.items()]
     sections = (
         (
@@ -714,6 +795,16 @@ def main(argv=None) -> dict:
             "(`pmlum_jax/host.py`). Each row below is a fresh process with other settings: the float64 rate at "
             "batch 4096, the single 150 s run at dt 1 ms, and whether three rows of the bench give the same bits "
             "in that batch, in a batch of 5 and alone (150 s each).",
+        ),
+        (
+            "compile split",
+            "Where a cold compile goes",
+            "Each function compiled cold in a fresh process (empty caches), with jax's staged API: tracing to a "
+            "jaxpr, lowering to StableHLO, then XLA: its HLO passes (timed from XLA's own log of them) and its "
+            "backend, the rest of the XLA compile (buffer assignment, LLVM IR emission, LLVM's optimisation and "
+            "machine code). The last column is the XLA compile of another fresh process with LLVM's optimisation "
+            "off (`--xla_backend_optimization_level=0`), whose code runs several times slower: the difference is "
+            "LLVM's optimisation.",
         ),
         (
             "cache",
