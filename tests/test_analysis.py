@@ -160,3 +160,19 @@ def test_pmlum_bench_is_no_longer_a_command(capsys):
         main(["bench"])
     assert e.value.code == 2
     assert "invalid choice: 'bench'" in capsys.readouterr().err
+
+
+def test_hlo_pass_seconds_reads_each_modules_span_from_the_xla_log():
+    from analysis.bench import _hlo_pass_seconds
+
+    log = "\n".join(
+        [
+            "I1216 19:24:49.000000 1 hlo_pass_pipeline.cc:303] Running HLO pass pipeline on module jit_a: x",
+            "I1216 19:24:49.500000 1 hlo_pass_pipeline.cc:176] HLO pass: dce time: 5 us",
+            "I1216 19:24:50.250000 1 hlo_pass_pipeline.cc:303] Running HLO pass pipeline on module jit_b: y",
+            "I1216 19:24:50.300000 1 other.cc:1] not a pass line",
+            "I1216 19:25:01.250000 1 hlo_pass_pipeline.cc:176] HLO pass: dce time: 5 us",
+        ]
+    )
+    spans = _hlo_pass_seconds(log)
+    assert spans == pytest.approx({"jit_a": 0.5, "jit_b": 11.0})

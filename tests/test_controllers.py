@@ -8,7 +8,7 @@ from conftest import random_arm
 
 import pmlum_jax as pj
 from pmlum_jax import controllers as C
-from pmlum_jax.simulation import rollout, rollout_batch, stack
+from pmlum_jax.simulation import control_params, rollout, rollout_batch, stack
 
 QD_AAP1 = np.array([1.4290, -1.0792, -1.8458])
 
@@ -53,6 +53,31 @@ def test_steering_input_has_zero_first_and_second_integral():
     np.testing.assert_allclose(np.cumsum(u1) * ds, u2, atol=1e-4)
     assert abs(u1[-1]) < 1e-4 and abs(u2[-1]) < 1e-4  # eq. 25
     np.testing.assert_allclose(np.sum(u1**2) * ds, T**3 * A**2 / (32 * np.pi**2), rtol=1e-4)  # eq. 35
+
+
+def test_steering_input_at_several_times_equals_each_time_alone():
+    """The tuple form (shared terms computed once, through a barrier) gives each time's bits."""
+    rng = np.random.default_rng(3)
+    A, T = jnp.asarray(rng.uniform(0.1, 2, 64)), jnp.asarray(rng.uniform(0.5, 4, 64))
+    times = tuple(jnp.asarray(rng.uniform(-0.5, 5, 64)) for _ in range(3))
+    piece = jnp.asarray(rng.uniform(-0.5, 5, 64))
+    together = jax.jit(lambda *t: C.steering_input(A, T, t, piece, barrier=lambda x: x))(*times)
+    for t, got in zip(times, together):
+        alone = jax.jit(lambda t: C.steering_input(A, T, t, piece))(t)
+        for a, b in zip(got, alone):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_approach_push_with_s_b_given_equals_its_own_test():
+    rng = np.random.default_rng(4)
+    cp = control_params(2, "robust")
+    q2, v = jnp.asarray(rng.uniform(-7, 7, 4096)), jnp.asarray(rng.normal(0, 0.1, 4096))
+    q2d = jnp.asarray(rng.uniform(-3.1, 3.1, 4096))
+    own = C.approach_push(cp, q2, v, q2d)
+    given = C.approach_push(cp, q2, v, q2d, C.s_b(q2, v, q2d))
+    assert 0 < int(jnp.sum(own[0])) < 4096  # both outcomes occur
+    for a, b in zip(own, given):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def one_cycle(eta2, q20, v0, eta1=0.5, dt=1e-3):

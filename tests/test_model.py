@@ -7,7 +7,7 @@ import pytest
 from conftest import random_arm
 
 import pmlum_jax as pj
-from pmlum_jax.integrator import odeint
+from pmlum_jax.integrator import odeint, rk4_step
 from pmlum_jax.model import pvp_mass_and_bias, solve_spd
 
 
@@ -114,3 +114,22 @@ def test_array_form_equals_the_unrolled_model():
         M0, H0 = mass_and_bias(arm, jnp.asarray(q), jnp.asarray(qd))
         np.testing.assert_allclose(M, M0, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(H, H0, rtol=1e-12, atol=1e-12)
+
+
+def test_rk4_step_with_inputs_at_the_stage_times_equals_the_input_computed_in_each_stage():
+    """``inputs`` (u at t, t + dt/2, t + dt) hand each stage the value it would compute itself."""
+
+    def u(t):
+        return jnp.sin(3 * t) + t**2
+
+    def f_self(t, x, a):
+        return jnp.stack([x[1], -a * x[0] + u(t)])
+
+    def f_given(t, x, ut, a):
+        return jnp.stack([x[1], -a * x[0] + ut])
+
+    x, t, dt = jnp.array([0.3, -1.2]), jnp.asarray(0.7), jnp.asarray(0.01)
+    ref = rk4_step(f_self, t, x, dt, 2.0)
+    got = rk4_step(f_given, t, x, dt, 2.0, inputs=(u(t), u(t + dt / 2), u(t + dt)))
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    assert not np.array_equal(np.asarray(got), np.asarray(rk4_step(f_given, t, x, dt, 2.0, inputs=(u(t),) * 3)))
