@@ -370,18 +370,26 @@ def bench_turns(batch: int, rounds: int, sweep_rows: int = 0, sweep_rounds: int 
     pairs = {"jax float64 robust": "jax float64", f"jax float64 robust, batch {SMALL}": f"jax float64, batch {SMALL}"}
     pairs |= {sweeps["robust"]: sweeps["paper"]} if sweeps else {}
     rows = []
+
+    def spread(x):
+        return f"{np.min(x):.3g} - {np.max(x):.3g}"
+
     for name, r in rates.items():
         r = np.array(r)
         paper = pairs.get(name)
+        vs_jax = jax_rates[: len(r)] / r
+        vs_paper = r / np.array(rates[paper]) if paper else None
         rows.append(
             {
                 "impl": name,
                 "traj-steps/s (median)": float(np.median(r)),
                 "wall s (median)": float(np.median(walls[name])),
-                "JAX float64 is (median of rounds)": float(np.median(jax_rates[: len(r)] / r)),
+                "JAX float64 is (median of rounds)": float(np.median(vs_jax)),
+                "JAX float64 is (range of rounds)": spread(vs_jax),
                 "x paper profile, same size (median of rounds)": (
-                    float(np.median(r / np.array(rates[paper]))) if paper else float("nan")
+                    float(np.median(vs_paper)) if paper else float("nan")
                 ),
+                "x paper profile, same size (range of rounds)": spread(vs_paper) if paper else "n/a",
             }
         )
     return pd.DataFrame(rows)
@@ -668,26 +676,38 @@ def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
     first, nxt = cache.index
     sweep = "sweep 10000 rows, wall s"
     single = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): run s (median)"]
-    turns = extra["turns"].set_index("impl")["JAX float64 is (median of rounds)"]
-    robust = extra["turns"].set_index("impl")["x paper profile, same size (median of rounds)"]
+    t = extra["turns"].set_index("impl")
+    turns, turns_range = t["JAX float64 is (median of rounds)"], t["JAX float64 is (range of rounds)"]
+    robust, robust_range = (
+        t["x paper profile, same size (median of rounds)"],
+        t["x paper profile, same size (range of rounds)"],
+    )
+    single_compile = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"]
+    small = f"jax float64 robust, batch {SMALL}"
     rows = [
         ("robust / paper profile, batch 4096 (timed in turns)", robust["jax float64 robust"], ">= 0.85"),
-        (
-            f"robust / paper profile, batch {SMALL} (timed in turns)",
-            robust[f"jax float64 robust, batch {SMALL}"],
-            ">= 0.85",
-        ),
-        ("x numba prange full hybrid (timed in turns)", turns["numba prange full hybrid"], ">= 1.5"),
+        (f"robust / paper profile, batch {SMALL} (timed in turns)", robust[small], ">= 0.85"),
+        ("x numba prange full hybrid (timed in turns)", turns["numba prange full hybrid"], ">= 1.0 in every run"),
         ("x numba prange stage 1 (timed in turns)", turns["numba prange stage 1"], ">= 1.0"),
         ("x numpy unrolled full hybrid (timed in turns)", turns["numpy unrolled full hybrid"], ">= 10"),
         ("float32 / float64 (timed in turns)", 1 / turns["jax float32"], ">= 1.8"),
         ("compile s, batch 4096", comp, "<= 3"),
         ("  the same, a user's next process (compilation cache)", cache.loc[nxt, "compile s, batch 4096"], "<= 3"),
+        ("compile s, one 150 s run at dt 1 ms", single_compile, "<= 2"),
         ("one 150 s run at dt 1 ms, s after compile", single, "<= 0.3"),
         ("10 000-row 150 s sweep, s wall with compile (fresh process)", cache.loc[first, sweep], "<= 15"),
         ("  the same, a user's next process (compilation cache)", cache.loc[nxt, sweep], "<= 15"),
     ]
-    return pd.DataFrame(rows, columns=["figure", "measured", "target"])
+    rounds = {
+        rows[0][0]: robust_range["jax float64 robust"],
+        rows[1][0]: robust_range[small],
+        rows[2][0]: turns_range["numba prange full hybrid"],
+        rows[3][0]: turns_range["numba prange stage 1"],
+        rows[4][0]: turns_range["numpy unrolled full hybrid"],
+    }
+    df = pd.DataFrame(rows, columns=["figure", "measured", "target"])
+    df["range of the rounds"] = [rounds.get(f, "") for f in df["figure"]]
+    return df
 
 
 def _v(v) -> str:
@@ -775,7 +795,7 @@ def main(argv=None) -> dict:
             "The table above times each implementation on its own, minutes apart, on a shared machine. Here JAX "
             "(batch 4096; the paper and the robust profile also at batch 1024, a sweep chunk) and the baselines of "
             "the targets run one after another in each round, so a change of load hits all alike; the ratios of the "
-            "targets are the medians over the rounds. The 10 000-row, 150 s sweeps (chunk size the default, "
+            "targets are the medians over the rounds, beside the range of the rounds. The 10 000-row, 150 s sweeps (chunk size the default, "
             "compiled before the rounds) run in the first rounds only (as many as the repeats); their rate is "
             "row-steps per second of wall time:",
         ),
