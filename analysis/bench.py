@@ -795,7 +795,8 @@ def main(argv=None) -> dict:
             "The table above times each implementation on its own, minutes apart, on a shared machine. Here JAX "
             "(batch 4096; the paper and the robust profile also at batch 1024, a sweep chunk) and the baselines of "
             "the targets run one after another in each round, so a change of load hits all alike; the ratios of the "
-            "targets are the medians over the rounds, beside the range of the rounds. The 10 000-row, 150 s sweeps (chunk size the default, "
+            "targets are the medians over the rounds, beside the range of the rounds. The 10 000-row, 150 s sweeps "
+            "(chunk size the default, "
             "compiled before the rounds) run in the first rounds only (as many as the repeats); their rate is "
             "row-steps per second of wall time:",
         ),
