@@ -173,12 +173,10 @@ def steering_input(A, T, s, s_piece=None, barrier=None):
     return out if isinstance(s, tuple) else out[0]
 
 
-def cycle_input(st: SteerState, t, t_piece, barrier=None):
-    """``(u, int u, int int u)`` of :func:`steering_input` for the current cycle of ``st``
-    at time ``t`` (``t_piece``: the time that selects the half-cycle; ``t`` a tuple: a tuple
-    of triples)."""
-    s = tuple(x - st.t_c for x in t) if isinstance(t, tuple) else t - st.t_c
-    return steering_input(st.A, st.T, s, t_piece - st.t_c, barrier)
+def cycle_input(st: SteerState, times: tuple, t_piece, barrier=None):
+    """``(u, int u, int int u)`` of :func:`steering_input` for the current cycle of ``st`` at
+    each of ``times`` (a tuple of triples; ``t_piece``: the time that selects the half-cycle)."""
+    return steering_input(st.A, st.T, tuple(t - st.t_c for t in times), t_piece - st.t_c, barrier)
 
 
 def active_accel(cp: ControlParams, st: SteerState, q, qd, q_d, plan=None, steering=True):
