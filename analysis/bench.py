@@ -454,15 +454,19 @@ def _settings_probe(batch: int, n_steps: int, repeats: int) -> dict:
 _PRINT = "import json, analysis.bench as b; print(json.dumps"
 
 
-def _fresh(code: str, flags: str | None = None, cache: str = "0") -> dict:
-    """The JSON last printed by ``code`` run in a fresh Python process (``flags``: its whole
-    ``XLA_FLAGS``, with pmlum_jax's own left out; ``cache``: its ``PMLUM_JAX_CACHE``)."""
-    env = dict(os.environ, PMLUM_JAX_CACHE=cache)
+def _fresh_process(code: str, flags: str | None = None, cache: str = "0", **env) -> subprocess.CompletedProcess:
+    """``code`` run in a fresh Python process (``flags``: its whole ``XLA_FLAGS``, with
+    pmlum_jax's own left out; ``cache``: its ``PMLUM_JAX_CACHE``; ``env``: more variables)."""
+    env = dict(os.environ, PMLUM_JAX_CACHE=cache, **env)
     if flags is not None:
         devices = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
         env.update(PMLUM_JAX_XLA_FLAGS="0", XLA_FLAGS=f"{devices} {flags}")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT, env=env)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT, env=env)
+
+
+def _fresh(code: str, flags: str | None = None, cache: str = "0") -> dict:
+    """The JSON last printed by ``code`` in :func:`_fresh_process`."""
+    return json.loads(_fresh_process(code, flags, cache).stdout.strip().splitlines()[-1])
 
 
 def _compile_split_probe(batch: int, n_steps: int) -> dict:
@@ -514,8 +518,7 @@ def bench_compile_split(batch: int, n_steps: int) -> pd.DataFrame:
     compile without LLVM's optimisation (whose code runs several times slower)."""
     code = f"{_PRINT}(b._compile_split_probe({batch}, {n_steps})))"
     shipped = " ".join(f for f in host_settings()["xla_flags_added"] if "device_count" not in f)
-    env = dict(os.environ, PMLUM_JAX_CACHE="0", TF_CPP_MIN_LOG_LEVEL="0", TF_CPP_VMODULE="hlo_pass_pipeline=1")
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT, env=env)
+    run = _fresh_process(code, TF_CPP_MIN_LOG_LEVEL="0", TF_CPP_VMODULE="hlo_pass_pipeline=1")
     times = json.loads(run.stdout.strip().splitlines()[-1])
     hlo_s = _hlo_pass_seconds(run.stderr)
     modules = {n: s for n, s in hlo_s.items() if "rollout" in n}
@@ -684,30 +687,27 @@ def targets(df: pd.DataFrame, extra: dict) -> pd.DataFrame:
     )
     single_compile = extra["single AAP1 A run, 150 s at dt 1 ms (paper profile): compile s"]
     small = f"jax float64 robust, batch {SMALL}"
-    rows = [
-        ("robust / paper profile, batch 4096 (timed in turns)", robust["jax float64 robust"], ">= 0.85"),
-        (f"robust / paper profile, batch {SMALL} (timed in turns)", robust[small], ">= 0.85"),
-        ("x numba prange full hybrid (timed in turns)", turns["numba prange full hybrid"], ">= 1.0 in every run"),
-        ("x numba prange stage 1 (timed in turns)", turns["numba prange stage 1"], ">= 1.0"),
-        ("x numpy unrolled full hybrid (timed in turns)", turns["numpy unrolled full hybrid"], ">= 10"),
-        ("float32 / float64 (timed in turns)", 1 / turns["jax float32"], ">= 1.8"),
-        ("compile s, batch 4096", comp, "<= 3"),
-        ("  the same, a user's next process (compilation cache)", cache.loc[nxt, "compile s, batch 4096"], "<= 3"),
-        ("compile s, one 150 s run at dt 1 ms", single_compile, "<= 2"),
-        ("one 150 s run at dt 1 ms, s after compile", single, "<= 0.3"),
-        ("10 000-row 150 s sweep, s wall with compile (fresh process)", cache.loc[first, sweep], "<= 15"),
-        ("  the same, a user's next process (compilation cache)", cache.loc[nxt, sweep], "<= 15"),
+    nb, n1, npy = "numba prange full hybrid", "numba prange stage 1", "numpy unrolled full hybrid"
+    rows = [  # figure, measured, target, range of the rounds (timed in turns)
+        (
+            "robust / paper profile, batch 4096 (timed in turns)",
+            robust["jax float64 robust"],
+            ">= 0.85",
+            robust_range["jax float64 robust"],
+        ),
+        (f"robust / paper profile, batch {SMALL} (timed in turns)", robust[small], ">= 0.85", robust_range[small]),
+        ("x numba prange full hybrid (timed in turns)", turns[nb], ">= 1.0 in every run", turns_range[nb]),
+        ("x numba prange stage 1 (timed in turns)", turns[n1], ">= 1.0", turns_range[n1]),
+        ("x numpy unrolled full hybrid (timed in turns)", turns[npy], ">= 10", turns_range[npy]),
+        ("float32 / float64 (timed in turns)", 1 / turns["jax float32"], ">= 1.8", ""),
+        ("compile s, batch 4096", comp, "<= 3", ""),
+        ("  the same, a user's next process (compilation cache)", cache.loc[nxt, "compile s, batch 4096"], "<= 3", ""),
+        ("compile s, one 150 s run at dt 1 ms", single_compile, "<= 2", ""),
+        ("one 150 s run at dt 1 ms, s after compile", single, "<= 0.3", ""),
+        ("10 000-row 150 s sweep, s wall with compile (fresh process)", cache.loc[first, sweep], "<= 15", ""),
+        ("  the same, a user's next process (compilation cache)", cache.loc[nxt, sweep], "<= 15", ""),
     ]
-    rounds = {
-        rows[0][0]: robust_range["jax float64 robust"],
-        rows[1][0]: robust_range[small],
-        rows[2][0]: turns_range["numba prange full hybrid"],
-        rows[3][0]: turns_range["numba prange stage 1"],
-        rows[4][0]: turns_range["numpy unrolled full hybrid"],
-    }
-    df = pd.DataFrame(rows, columns=["figure", "measured", "target"])
-    df["range of the rounds"] = [rounds.get(f, "") for f in df["figure"]]
-    return df
+    return pd.DataFrame(rows, columns=["figure", "measured", "target", "range of the rounds"])
 
 
 def _v(v) -> str:
