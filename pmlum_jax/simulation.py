@@ -277,7 +277,8 @@ def _on_event_lanes(f, mask, keep, *args, token=None, lanes=None):
     computed on the ``mask`` lanes only.
 
     At most :data:`EVENT_LANES` of them are gathered, updated and put back; with none
-    nothing is computed, with more every lane is (a ``lax.switch``). A row's bits are the
+    nothing is computed, with more every lane is (a ``lax.switch``; a batch no larger than
+    that capacity, a single run say, is computed whole or not at all). A row's bits are the
     same either way: the same arithmetic runs on it. Gathers only, no scatter or sort: XLA
     on CPU then compiles a whole rollout loop as one function (:mod:`pmlum_jax.host`).
     ``lanes``: the capacity (default :data:`EVENT_LANES`).
@@ -289,6 +290,9 @@ def _on_event_lanes(f, mask, keep, *args, token=None, lanes=None):
     K = min(EVENT_LANES if lanes is None else lanes, B)
     if K == 0:
         return jax.vmap(f)(*args)
+    count = jnp.sum(mask)
+    if K == B:  # the lanes would be the whole batch (a single run): no gathers, one copy of f
+        return jax.lax.cond(count > 0, lambda: jax.vmap(f)(*args), lambda: keep)
 
     def few():
         rank = jnp.cumsum(mask, dtype=jnp.int32)  # event lane b is the rank[b]-th one
@@ -301,7 +305,6 @@ def _on_event_lanes(f, mask, keep, *args, token=None, lanes=None):
         )
         return jax.tree.map(back, keep, out)
 
-    count = jnp.sum(mask)
     return jax.lax.switch((count > 0).astype(jnp.int32) + (count > K), [lambda: keep, few, lambda: jax.vmap(f)(*args)])
 
 

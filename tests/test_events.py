@@ -112,9 +112,11 @@ def test_hoisted_coefficients_give_the_model_bits():
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
 
 
-def test_event_lanes_branches(monkeypatch):
-    """None, few and more lanes than the capacity with an event: the values of updating every lane."""
-    monkeypatch.setattr(S, "EVENT_LANES", 2)
+@pytest.mark.parametrize("capacity", [2, 10, 16])
+def test_event_lanes_branches(monkeypatch, capacity):
+    """None, few and more lanes than the capacity with an event (and a batch no larger than the
+    capacity, computed whole): the values of updating every lane."""
+    monkeypatch.setattr(S, "EVENT_LANES", capacity)
     keep = jnp.arange(10.0)
     for lanes in ([], [3, 7], [0, 9], range(10)):
         mask = jnp.zeros(10, bool).at[jnp.asarray(list(lanes), int)].set(True)
