@@ -423,12 +423,14 @@ def bench_step_cost(rates: dict, cores: int) -> pd.DataFrame:
 
 
 _LOOP = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+_COPIES = "--xla_cpu_copy_insertion_use_region_analysis=true"
 SETTINGS = {  # process-wide XLA settings, each run in a fresh process; the first is what pmlum_jax sets
-    "AVX, whole-loop compilation (shipped)": f"--xla_cpu_max_isa=AVX {_LOOP}",
-    "AVX, kernel by kernel (XLA's default loops)": "--xla_cpu_max_isa=AVX",
-    "AVX2 (with FMA), whole-loop": f"--xla_cpu_max_isa=AVX2 {_LOOP}",
-    "AVX512, whole-loop": f"--xla_cpu_max_isa=AVX512 {_LOOP}",
-    "no ISA cap (the CPU's), whole-loop": _LOOP,
+    "AVX, whole-loop compilation, no copies through conditionals (shipped)": f"--xla_cpu_max_isa=AVX {_LOOP} {_COPIES}",
+    "AVX, whole-loop, XLA's default copies": f"--xla_cpu_max_isa=AVX {_LOOP}",
+    "AVX, kernel by kernel (XLA's default loops)": f"--xla_cpu_max_isa=AVX {_COPIES}",
+    "AVX2 (with FMA), whole-loop": f"--xla_cpu_max_isa=AVX2 {_LOOP} {_COPIES}",
+    "AVX512, whole-loop": f"--xla_cpu_max_isa=AVX512 {_LOOP} {_COPIES}",
+    "no ISA cap (the CPU's), whole-loop": f"{_LOOP} {_COPIES}",
 }
 
 
@@ -812,7 +814,8 @@ def main(argv=None) -> dict:
             "settings",
             "What the process-wide settings cost and buy",
             "`import pmlum_jax` caps XLA at AVX without FMA, for bitwise-reproducible rows, and has XLA compile a "
-            "whole rollout loop as one function instead of dispatching each kernel of the step on its own "
+            "whole rollout loop as one function instead of dispatching each kernel of the step on its own, "
+            "without the copies XLA otherwise makes of every value a conditional hands through "
             "(`pmlum_jax/host.py`). Each row below is a fresh process with other settings: the float64 rate at "
             "batch 4096, the single 150 s run at dt 1 ms, and whether three rows of the bench give the same bits "
             "in that batch, in a batch of 5 and alone (150 s each).",

@@ -4,6 +4,11 @@
   alike (XLA's AVX2 code contracts ``a*b+c`` into FMAs differently in vector loops and their
   scalar remainders), so a row gives the same bits whatever the batch size, device count or
   executor; the steering cycles amplify last-bit differences into different trajectories.
+- ``XLA_FLAGS += --xla_cpu_copy_insertion_use_region_analysis=true``: XLA on CPU then leaves
+  out the copies it otherwise puts into every branch that hands a value through a
+  conditional, as the fusion barriers of :func:`pmlum_jax.simulation.materialize` do (the
+  batched step's copies went from 184 to 48, and it ran about 1.07 x, the same bits; GPUs do
+  this by default).
 - ``XLA_FLAGS += --xla_force_host_platform_device_count=<cores>``: one XLA CPU device per core,
   so batches shard across the cores (XLA runs one device's elementwise loops on one thread).
 - ``XLA_FLAGS += --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10^15``:
@@ -50,6 +55,8 @@ def apply_on_import() -> None:
         flags = os.environ.get("XLA_FLAGS", "")
         if platform.machine().lower() in ("x86_64", "amd64") and "xla_cpu_max_isa" not in flags:
             added.append("--xla_cpu_max_isa=AVX")
+        if "xla_cpu_copy_insertion_use_region_analysis" not in flags:
+            added.append("--xla_cpu_copy_insertion_use_region_analysis=true")
         if "xla_backend_extra_options" not in flags:
             added.append(f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}")
         if "xla_force_host_platform_device_count" not in flags:

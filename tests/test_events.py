@@ -190,3 +190,34 @@ def test_batched_rollout_loops_are_compiled_whole():
     for scns in _mixed_rows():
         lowered = S._rollout_batch.lower(S.stack(scns * len(jax.devices())), 4, False, jnp.ones((), jnp.int32), mesh)
         assert _compiled_whole(lowered.compile().as_text())
+
+
+def test_fusion_barriers_hand_values_through_without_copies():
+    """The barriers of ``simulation.materialize`` (conditionals whose taken branch hands its
+    operands through, the other doubles them) copy almost nothing of what they hand through,
+    with pmlum_jax's XLA flags (``pmlum_jax.host``; 4 of 93 values): XLA's default copy
+    insertion copies every value in the taken branch."""
+    from analysis import hlo
+
+    assert "xla_cpu_copy_insertion_use_region_analysis=true" in __import__("os").environ.get("XLA_FLAGS", "")
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("rows",))
+    scn = S.stack(_mixed_rows()[0])
+    m = hlo.Module(S._rollout_batch.lower(scn, 4, False, jnp.ones((), jnp.int32), mesh).compile().as_text())
+    moves = {"parameter", "get-tuple-element", "tuple", "constant"}
+
+    def ops(comp):  # opcodes of a computation, fused ones included
+        out = []
+        for *_, op, _, attrs in m.comps[comp]:
+            out += ops(m.called(attrs, "calls")[0]) if op == "fusion" else [op]
+        return out
+
+    barriers = [  # (doubling branch, taken branch)
+        (ops(branches[0]), ops(branches[1]))
+        for comp in m.comps.values()
+        for *_, op, _, attrs in comp
+        if op == "conditional" and len(branches := m.called(attrs, "branch_computations")) == 2
+        if set(ops(branches[0])) <= moves | {"add"} and set(ops(branches[1])) <= moves | {"copy"}
+    ]
+    values, copies = (sum(b.count(op) for b in side) for side, op in zip(zip(*barriers), ("add", "copy")))
+    assert len(barriers) >= 10 and values >= 50  # the step's barriers: trig, M and H, qdd, ...
+    assert copies <= values // 10
