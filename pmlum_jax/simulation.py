@@ -121,10 +121,12 @@ def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: 
     v = C.active_accel(scn.ctrl, st, q, qd, scn.q_d, plan, flags.steering)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     n = q.shape[0]
-    # the kernel polynomials once, then the orientations once: XLA would repeat both in the
-    # fusion of every output that needs them (a sine and a cosine each, every M and H entry)
-    v, parts = materialize((v, [sincos_parts(q[j]) for j in range(1, n)]), token)
-    trig = materialize(relative_trig(q, parts), token)
+    # the kernel polynomials once (after their shared range reduction, once), then the
+    # orientations once: XLA would repeat each in the fusion of every output that needs it
+    # (a sine and a cosine each, every M and H entry)
+    barrier = partial(materialize, token=token)
+    v, parts = barrier((v, [sincos_parts(q[j], barrier) for j in range(1, n)]))
+    trig = barrier(relative_trig(q, parts))
     M, H = mass_bias_terms(scn.arm, q, qd, trig, coef[0])
     if scn.arm_ctrl is None:
         # Exact model: one evaluation of M and H serves controller and plant. The PFL torque

@@ -39,12 +39,16 @@ def _poly(z, coeffs):
     return acc
 
 
-def sincos_parts(x):
+def sincos_parts(x, barrier=None):
     """The work of :func:`sincos` before its quadrant selection: the kernel polynomials ``s``
     and ``c`` on the reduced angle, and the quadrant ``k mod 4``. A caller that computes these
-    once (into buffers) keeps XLA from repeating them in the fusion of each output."""
+    once (into buffers) keeps XLA from repeating them in the fusion of each output.
+    ``barrier``: a function the reduced angle passes through before the two polynomials that
+    share it (a fusion barrier; the result is the same)."""
     k = jnp.round(x * _TWO_OVER_PI)
     r = ((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]
+    if barrier is not None:
+        k, r = barrier((k, r))
     z = r * r
     s = r + r * z * _poly(z, _S)
     c = 1.0 - 0.5 * z + z * z * _poly(z, _C)
