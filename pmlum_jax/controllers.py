@@ -349,7 +349,9 @@ class ModeEvents(NamedTuple):
     to_stage1: jnp.ndarray  # -> STAGE1
 
 
-def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp, approaching=True) -> ModeEvents:
+def mode_events(
+    arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, Mp, approaching=True, barrier=None
+) -> ModeEvents:
     """Switching logic at a step boundary (S_1 = S_a and S_b; Algorithm 2; §7.1-7.2).
 
     STAGE1 -> STEER when S_a holds and S_b holds with the margin (and, with ``approach``,
@@ -365,6 +367,8 @@ def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     ``approaching`` False: :func:`approach_push` is not evaluated, ``approach`` is False and
     ``dv`` 0; the caller decides the approach cycles of the trajectories that ``ask`` for
     one (:func:`decide_approach`; the batched step does it on those rows only).
+    ``barrier``: a function the tests that several decisions share pass through (the batched
+    step's fusion barrier; the result is the same).
     """
     q2d = q_d[-1]
     q2, v = settled_pl(cp, q, qd, q_d, Mp)
@@ -375,6 +379,8 @@ def mode_events(arm: Arm, cp: ControlParams, st: SteerState, t, q, qd, q_d, dt, 
     approach_on = cp.approach > 0
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
+    if barrier is not None:
+        q2, v, e, cycle_end, sa, sb, switch = barrier((q2, v, e, cycle_end, sa, sb, switch))
     ask = (st.mode == STAGE1) & sa & ~switch & approach_on
     push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d, sb), (jnp.zeros((), bool), jnp.zeros_like(v)))
     steer_end = cycle_end & (st.mode == STEER)

@@ -338,7 +338,7 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     cp, arm = scn.ctrl, controller_arm(scn)
     ev = jax.vmap(_state_events)(scn, c, t)
     approaching = False if APPROACH_LANES else _any(cp.approach > 0)
-    events = jax.vmap(C.mode_events, (0,) * 9 + (None,))(
+    events = jax.vmap(partial(C.mode_events, barrier=partial(materialize, token=token)), (0,) * 9 + (None,))(
         arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
     )
     if APPROACH_LANES:  # the approach test on the rows that ask for it only
