@@ -375,12 +375,14 @@ def mode_events(
     e = wrap(q2 - q2d)
     cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
     sa = s_a(cp, q, qd, q_d)
+    if barrier is not None:
+        q2, v, e, cycle_end, sa = barrier((q2, v, e, cycle_end, sa))
     sb = s_b(q2, v, q2d)
     approach_on = cp.approach > 0
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
     if barrier is not None:
-        q2, v, e, cycle_end, sa, sb, switch = barrier((q2, v, e, cycle_end, sa, sb, switch))
+        sb, switch = barrier((sb, switch))
     ask = (st.mode == STAGE1) & sa & ~switch & approach_on
     push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d, sb), (jnp.zeros((), bool), jnp.zeros_like(v)))
     steer_end = cycle_end & (st.mode == STEER)

@@ -188,11 +188,15 @@ def _first(t_old, cond, t):
     return jnp.where(jnp.isnan(t_old) & cond, t, t_old)
 
 
-def _state_events(scn: Scenario, c: "Carry", t) -> "Carry":
+def _state_events(scn: Scenario, c: "Carry", t, barrier=None) -> "Carry":
     """``c`` with the events of its state at time ``t``: divergence, t1, entry into and
-    exit from the tolerance box (``t_converged`` is the start of the current stay)."""
+    exit from the tolerance box (``t_converged`` is the start of the current stay).
+    ``barrier``: a function the tests that several of them share pass through (the batched
+    step's fusion barrier; the result is the same)."""
     bad = _is_bad(c)
     inside = _at_target(scn, c.q, c.qd) & ~bad
+    if barrier is not None:
+        bad, inside = barrier((bad, inside))
     return c._replace(
         diverged=bad,
         t1=_first(c.t1, C.s_a(scn.ctrl, c.q, c.qd, scn.q_d) & ~bad, t),
@@ -336,7 +340,7 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     """
     t = k * scn.dt
     cp, arm = scn.ctrl, controller_arm(scn)
-    ev = jax.vmap(_state_events)(scn, c, t)
+    ev = jax.vmap(partial(_state_events, barrier=partial(materialize, token=token)))(scn, c, t)
     approaching = False if APPROACH_LANES else _any(cp.approach > 0)
     events = jax.vmap(partial(C.mode_events, barrier=partial(materialize, token=token)), (0,) * 9 + (None,))(
         arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
