@@ -7,8 +7,8 @@
 - ``XLA_FLAGS += --xla_cpu_copy_insertion_use_region_analysis=true``: XLA on CPU then leaves
   out the copies it otherwise puts into every branch that hands a value through a
   conditional, as the fusion barriers of :func:`pmlum_jax.simulation.materialize` do (the
-  batched step's copies went from 184 to 48, and it ran about 1.07 x, the same bits; GPUs do
-  this by default).
+  batched step's copies went from 184 to 48, and it ran 1.07-1.10 x, the same bits;
+  docs/performance.md; GPUs do this by default).
 - ``XLA_FLAGS += --xla_force_host_platform_device_count=<cores>``: one XLA CPU device per core,
   so batches shard across the cores (XLA runs one device's elementwise loops on one thread).
 - ``XLA_FLAGS += --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10^15``:

@@ -195,7 +195,7 @@ def test_batched_rollout_loops_are_compiled_whole():
 def test_fusion_barriers_hand_values_through_without_copies():
     """The barriers of ``simulation.materialize`` (conditionals whose taken branch hands its
     operands through, the other doubles them) copy almost nothing of what they hand through,
-    with pmlum_jax's XLA flags (``pmlum_jax.host``; 4 of 93 values): XLA's default copy
+    with pmlum_jax's XLA flags (``pmlum_jax.host``; 4 of 109 values): XLA's default copy
     insertion copies every value in the taken branch."""
     from analysis import hlo
 
