@@ -340,15 +340,16 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     """
     t = k * scn.dt
     cp, arm = scn.ctrl, controller_arm(scn)
-    ev = jax.vmap(partial(_state_events, barrier=partial(materialize, token=token)))(scn, c, t)
+    barrier = partial(materialize, token=token)
+    ev = jax.vmap(partial(_state_events, barrier=barrier))(scn, c, t)
     approaching = False if APPROACH_LANES else _any(cp.approach > 0)
-    events = jax.vmap(partial(C.mode_events, barrier=partial(materialize, token=token)), (0,) * 9 + (None,))(
+    events = jax.vmap(partial(C.mode_events, barrier=barrier), (0,) * 9 + (None,))(
         arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
     )
     if APPROACH_LANES:  # the approach test on the rows that ask for it only
         no_push = (jnp.zeros_like(events.ask), jnp.zeros_like(events.v))
         push, dv = _on_event_lanes(
-            partial(C.approach_push, barrier=partial(materialize, token=token)),
+            partial(C.approach_push, barrier=barrier),
             events.ask,
             no_push,
             cp,
@@ -392,9 +393,10 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     # the cycle's input at the three stage times, once (every stage selects the half-cycle by the midpoint)
     t_mid = t + dt / 2
     zero = jnp.zeros_like(t)
+    barrier = partial(materialize, token=token)
     plans = C.when(
         flags.steering,
-        lambda: materialize(C.cycle_input(st, (t, t_mid, t + dt), t_mid, partial(materialize, token=token)), token),
+        lambda: barrier(C.cycle_input(st, (t, t_mid, t + dt), t_mid, barrier)),
         ((zero, zero, zero),) * 3,
     )
     # the first RK4 stage is the state at the step start: it also gives the applied torque
