@@ -15,6 +15,7 @@ are checkpointed under ``results/analysis/tuning`` (a re-run resumes).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -187,10 +188,17 @@ def tune_preset(preset: str, run: dict, s: dict, work, progress: bool):
     space = T.make_space(d, PAPER_NAMES, None, pool)
     st = T.Settings(**s)
     ev = T.Evaluator(space, st.batch, d.run.n_steps)
-    ckpt = None if work is None else work / f"checkpoint_{preset}.pkl"
+    ckpt = None if work is None else checkpoint_path(work, preset, d, space, st)
     obj = T.Objective(d.run.t_final, None)
     tr = T.run_method("es", space, pool, pool, ev, obj, st, checkpoint=ckpt, progress=progress)
     return space, tr, pool
+
+
+def checkpoint_path(work, preset: str, d, space, st):
+    """The preset's checkpoint in ``work``, named by what the run depends on (definition,
+    knobs, settings): a run with another of them starts afresh instead of resuming."""
+    key = dict(definition=d.hash, knobs=[dataclasses.asdict(k) for k in space.knobs], settings=dataclasses.asdict(st))
+    return work / f"checkpoint_{preset}_{T.fingerprint(key)}.pkl"
 
 
 def verify_preset(preset: str, run: dict, space, points: list, batch: int) -> list[pd.DataFrame]:

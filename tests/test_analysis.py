@@ -123,6 +123,22 @@ def test_tuning_quick(tmp_path):
         _image(tmp_path / "tuning" / name)
 
 
+def test_tuning_checkpoints_are_named_by_what_the_run_depends_on(tmp_path):
+    """A preset's checkpoint is resumed only by a run with the same definition, knobs and
+    settings: any other gets another file (it would have resumed a stale one)."""
+    from analysis import tuning
+    from pmlum_jax import tuning as T
+    from pmlum_jax.sweep import load_definition
+
+    def path(dt=0.01, names=tuning.PAPER_NAMES, iters=4):
+        d = load_definition(tuning.paper_definition("AAP1", dt, 150.0))
+        space = T.make_space(d, names, None, T.Pool.draw(d, 0, d.seed))
+        return tuning.checkpoint_path(tmp_path, "AAP1", d, space, T.Settings(iters=iters))
+
+    assert path() == path() and path().parent == tmp_path and path().name.startswith("checkpoint_AAP1_")
+    assert len({path(), path(dt=0.02), path(names=["eta1", "eta2"]), path(iters=5)}) == 4
+
+
 @pytest.mark.slow  # a benchmark, even in its quick mode (34 s)
 def test_bench_quick(tmp_path):
     from analysis import bench
