@@ -8,7 +8,8 @@
 
 Writes ``tuning.md`` and ``tuning/`` (figures, CSVs and the parameter files
 ``mc_aap1_robust.toml``, ``paper_<PRESET>.toml``, ready for ``--params``). The tuning runs
-are checkpointed under ``results/analysis/tuning`` (a re-run resumes).
+are checkpointed under ``results/analysis/tuning`` (a re-run with the same definitions and
+settings resumes).
 
     python -m analysis.tuning [--quick] [--out DIR]
 """
