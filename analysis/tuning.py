@@ -16,7 +16,6 @@ settings resumes).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -198,8 +197,7 @@ def tune_preset(preset: str, run: dict, s: dict, work, progress: bool):
 def checkpoint_path(work, preset: str, d, space, st):
     """The preset's checkpoint in ``work``, named by what the run depends on (definition,
     knobs, settings): a run with another of them starts afresh instead of resuming."""
-    key = dict(definition=d.hash, knobs=[dataclasses.asdict(k) for k in space.knobs], settings=dataclasses.asdict(st))
-    return work / f"checkpoint_{preset}_{T.fingerprint(key)}.pkl"
+    return work / f"checkpoint_{preset}_{T.fingerprint(T.run_key(d, space, st))}.pkl"
 
 
 def verify_preset(preset: str, run: dict, space, points: list, batch: int) -> list[pd.DataFrame]:

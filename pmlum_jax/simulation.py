@@ -133,27 +133,25 @@ def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: 
         # gives the active joints exactly v; the disturbance less its estimate adds M^-1 (d - d_hat),
         # exactly 0 without either (then skipped).
         if full:
-            M, H = materialize((M, H), token)
+            M, H = barrier((M, H))
         else:
-            M[-1], H[-1] = materialize((M[-1], H[-1]), token)
+            M[-1], H[-1] = barrier((M[-1], H[-1]))
         M_ctrl = M
         tau_a, qdd_p = C.pfl(M, H, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         r = [d[i] - d_hat[i] for i in range(n - 1)] + [d[-1]]
         # the later stages have the passive row of M: the rest of it is computed for the solve only
         M_all = (lambda: M) if full else (lambda: mass_bias_terms(scn.arm, q, qd, trig, coef[0])[0][:-1] + [M[-1]])
-        extra = C.when(
-            flags.disturbed, lambda: materialize(solve_terms(M_all(), r), token), [jnp.zeros_like(qdd_p)] * n
-        )
+        extra = C.when(flags.disturbed, lambda: barrier(solve_terms(M_all(), r)), [jnp.zeros_like(qdd_p)] * n)
         qdd = jnp.stack([v[i] + extra[i] for i in range(n - 1)] + [qdd_p + extra[-1]])
     else:
-        M, H = materialize((M, H), token)
-        M_ctrl, H_ctrl = materialize(mass_bias_terms(scn.arm_ctrl, q, qd, trig, coef[1]), token)
+        M, H = barrier((M, H))
+        M_ctrl, H_ctrl = barrier(mass_bias_terms(scn.arm_ctrl, q, qd, trig, coef[1]))
         tau_a, _ = C.pfl(M_ctrl, H_ctrl, v)
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
-        rhs = materialize([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]], token)
+        rhs = barrier([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]])
         qdd = jnp.stack(solve_terms(M, rhs))
-    return materialize(qdd, token), tau_a, v, M_ctrl
+    return barrier(qdd), tau_a, v, M_ctrl
 
 
 def _coefficients(scn: Scenario):

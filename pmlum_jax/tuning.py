@@ -695,6 +695,14 @@ def fingerprint(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def run_key(d, space: Space, s: Settings, **more) -> dict:
+    """What a tuning run's result depends on: the sweep definition, the knobs, the settings and
+    ``more``; its :func:`fingerprint` names the run's folder contents and checkpoints."""
+    return dict(
+        definition=d.hash, knobs=[dataclasses.asdict(k) for k in space.knobs], settings=dataclasses.asdict(s), **more
+    )
+
+
 def history_frame(space: Space, trace: Trace) -> pd.DataFrame:
     """One row per iteration: objective and the parameters then (values, not z)."""
     X = space.x(np.array(trace.path)) if trace.path else np.zeros((0, len(space.knobs)))
@@ -811,15 +819,7 @@ def tune(
     held = Pool.draw(d, held_out_rows, d.seed + 3)
     profile = d.base.get("profile", "paper")
     ev = Evaluator(space, s.batch, d.run.n_steps)
-    key = dict(
-        definition=d.hash,
-        knobs=[dataclasses.asdict(k) for k in space.knobs],
-        settings=dataclasses.asdict(s),
-        held_out_rows=held_out_rows,
-        tau_max=tau_max,
-        w_tau=w_tau,
-        w_fail=w_fail,
-    )
+    key = run_key(d, space, s, held_out_rows=held_out_rows, tau_max=tau_max, w_tau=w_tau, w_fail=w_fail)
     fp = fingerprint(key)
     if out is not None:
         out = Path(out)
