@@ -408,6 +408,11 @@ def decide_approach(ev: ModeEvents, push, dv) -> ModeEvents:
     return ev._replace(approach=ev.ask & push, dv=dv)
 
 
+def only_where(ev: ModeEvents, now) -> ModeEvents:
+    """``ev`` with no event where ``now`` is False: a sampled controller decides at its updates."""
+    return ev._replace(**{f: getattr(ev, f) & now for f in ("ask", "learn", "steer", "approach", "done", "to_stage1")})
+
+
 def any_event(ev: ModeEvents):
     """Whether :func:`apply_events` changes the state: False for most trajectories at most steps."""
     return ev.learn | ev.steer | ev.approach | ev.done | ev.to_stage1

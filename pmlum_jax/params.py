@@ -22,9 +22,11 @@ PROFILES = ("paper", "robust")
 class Param(NamedTuple):
     """Declaration of one controller parameter.
 
-    kind: ``float`` (a scalar), ``gains`` (one value per active link; a scalar broadcasts)
-    or ``switch`` (off/on, stored as 0.0/1.0). ``lo``/``hi`` bound the value (``None``:
-    unbounded), open where ``lo_open``/``hi_open``; ``inf`` allowed only if ``allow_inf``.
+    kind: ``float`` (a scalar), ``int`` (a whole number), ``gains`` (one value per active
+    link; a scalar broadcasts), ``joints`` (one value per joint, the passive one included) or
+    ``switch`` (off/on, stored as 0.0/1.0). ``lo``/``hi`` bound the value (``None``:
+    unbounded), open where ``lo_open``/``hi_open``; ``inf`` allowed only if ``allow_inf``;
+    ``off``: a value accepted outside the bounds, meaning "off" (e.g. 0 encoder counts).
     ``robust``: the value under ``profile = "robust"`` (``None``: the default).
     """
 
@@ -39,6 +41,7 @@ class Param(NamedTuple):
     hi_open: bool = False
     allow_inf: bool = False
     robust: object = None
+    off: float | None = None
 
     @property
     def flag(self) -> str:
@@ -52,11 +55,20 @@ class Param(NamedTuple):
         """The accepted range in words, e.g. ``in [0, 1)`` or ``> 0``."""
         if self.kind == "switch":
             return "true or false"
+        whole = "a whole number " if self.kind == "int" else ""
+        off = f"{self.off:g} (off) or " if self.off is not None else ""
         if self.lo is not None and self.hi is not None:
-            return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+            lo, hi = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+            return f"{off}{whole}in {lo}{self.lo:g}, {self.hi:g}{hi}"
         if self.lo is not None:
-            return f"{'>' if self.lo_open else '>='} {self.lo:g}" + (" (inf allowed)" if self.allow_inf else "")
+            inf = " (inf allowed)" if self.allow_inf else ""
+            return f"{off}{whole}{'>' if self.lo_open else '>='} {self.lo:g}{inf}"
         return "finite"
+
+    @property
+    def per_joint(self) -> bool:
+        """One value per active link (``gains``) or per joint (``joints``)."""
+        return self.kind in ("gains", "joints")
 
 
 def _p(*args, **kw) -> Param:
@@ -186,11 +198,17 @@ ControlParams.__doc__ = (
 
 
 def check_value(name: str, value, m: int | None = None) -> np.ndarray:
-    """``value`` of parameter ``name`` validated: a float array, shape (m,) for gains.
+    """``value`` of controller parameter ``name`` validated: a float array, shape (m,) for gains.
 
     Raises :class:`UserError` naming the parameter and the accepted values.
     """
-    p = BY_NAME[name]
+    return check_param(BY_NAME[name], value, m)
+
+
+def check_param(p: Param, value, m: int | None = None) -> np.ndarray:
+    """``value`` of the declaration ``p`` validated (any table of declarations): a float
+    array, shape (m,) for gains and (m + 1,) for joints. Raises :class:`UserError`."""
+    name = p.name
     if p.kind == "switch":
         if isinstance(value, (bool, np.bool_)) or value in (0, 1):
             return np.asarray(float(bool(value)))
@@ -199,20 +217,25 @@ def check_value(name: str, value, m: int | None = None) -> np.ndarray:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise UserError(f"'{name}' must be a number{'s' if p.kind == 'gains' else ''}, got {value!r}") from None
-    if p.kind == "gains":
+    if p.per_joint:
+        k, what = (m, "active link") if p.kind == "gains" else (m + 1, "joint")
         if a.size == 1:
-            a = np.full(m, float(a.ravel()[0]))
-        if a.shape != (m,):
-            raise UserError(f"'{name}' must have 1 or {m} entries (one per active link), got {a.size}")
+            a = np.full(k, float(a.ravel()[0]))
+        if a.shape != (k,):
+            raise UserError(f"'{name}' must have 1 or {k} entries (one per {what}), got {a.size}")
     elif a.ndim:
         raise UserError(f"'{name}' must be one number, got {value!r}")
-    check_values(name, a)
+    check_column(p, a)
     return a
 
 
 def check_values(name: str, a) -> None:
-    """Range check of any array of values of parameter ``name`` (a sweep column included)."""
-    p = BY_NAME[name]
+    """Range check of any array of values of controller parameter ``name`` (a sweep column included)."""
+    check_column(BY_NAME[name], a)
+
+
+def check_column(p: Param, a) -> None:
+    """Range check of any array of values of the declaration ``p``."""
     a = np.asarray(a, dtype=float)
     if p.kind == "switch":
         return
@@ -221,9 +244,13 @@ def check_values(name: str, a) -> None:
         bad |= (a <= p.lo) if p.lo_open else (a < p.lo)
     if p.hi is not None:
         bad |= (a >= p.hi) if p.hi_open else (a > p.hi)
+    if p.kind == "int":
+        bad |= np.isfinite(a) & (a != np.round(a))
+    if p.off is not None:
+        bad &= a != p.off
     if np.any(bad):
         got = a[bad].ravel()[0]
-        raise UserError(f"'{name}' must be {p.accepted()}, got {got:g}")
+        raise UserError(f"'{p.name}' must be {p.accepted()}, got {got:g}")
 
 
 def resolve(m: int, profile: str = "paper", **given) -> dict:
@@ -248,6 +275,14 @@ def resolve(m: int, profile: str = "paper", **given) -> dict:
             )
         out[p.name] = check_value(p.name, value, m)
     return out
+
+
+def config_type(name: str, options: tuple, doc: str):
+    """The pytree (a NamedTuple of arrays) of one stage's options, a field per declaration:
+    the stage's config, as Isaac Lab's ``NoiseCfg`` and ``ActuatorCfg`` are."""
+    cls = NamedTuple(name, [(p.name, object) for p in options])
+    cls.__doc__ = f"{doc} Fields: " + ", ".join(f"{p.name} [{p.unit or '-'}]" for p in options) + "."
+    return cls
 
 
 def check_profile(profile) -> str:

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import actuator, loop, perturbation, plant
 from . import controllers as C
 from .errors import UserError
 from .integrator import rk4_step
@@ -50,6 +51,8 @@ class Scenario(NamedTuple):
     velocities and target angles, shape (n,). ctrl: :class:`ControlParams`. dist: constant
     disturbance torque per joint, shape (n,), applied from ``dist_t0`` on. dt: step [s].
     steer_start: 1 starts directly in stage 2 (the ideal PVP start) when S_b holds at t = 0.
+    hw: the sensors, actuators, friction and pulses (:class:`~pmlum_jax.loop.Hardware`), or
+    None (a static choice) for today's ideal, continuous loop.
     """
 
     arm: Arm
@@ -62,6 +65,7 @@ class Scenario(NamedTuple):
     dist_t0: jnp.ndarray
     dt: jnp.ndarray
     steer_start: jnp.ndarray
+    hw: loop.Hardware | None = None
 
 
 class Carry(NamedTuple):
@@ -79,6 +83,7 @@ class Carry(NamedTuple):
     diverged: jnp.ndarray
     d_hat: jnp.ndarray  # disturbance-observer estimate on the active joints (m,), N m, for the next step
     Mp_prev: jnp.ndarray  # the passive row of the controller's M at the previous step start (n,)
+    hw: loop.HwState | None = None  # the sampled loop's state (scn.hw given)
 
 
 def materialize(tree, token):
@@ -243,6 +248,7 @@ def _init(scn: Scenario) -> Carry:
         jnp.zeros((), bool),
         jnp.zeros(m, scn.dt.dtype),
         mass_and_bias(controller_arm(scn), scn.q0, scn.qd0)[0][-1],
+        None if scn.hw is None else loop.init_state(scn.hw, scn.q0, scn.qd0),
     )
 
 
@@ -339,11 +345,17 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     t = k * scn.dt
     cp, arm = scn.ctrl, controller_arm(scn)
     barrier = partial(materialize, token=token)
+    q_c, qd_c = c.q, c.qd  # what the controller sees: the true state, or the sensors' (scn.hw)
+    if scn.hw is not None:
+        c = c._replace(hw=jax.vmap(loop.sense, (0, 0, 0, 0, None, 0))(scn.hw, c.hw, c.q, c.qd, k, scn.dt))
+        q_c, qd_c = c.hw.view_q, c.hw.view_qd
     ev = jax.vmap(partial(_state_events, barrier=barrier))(scn, c, t)
     approaching = False if APPROACH_LANES else _any(cp.approach > 0)
     events = jax.vmap(partial(C.mode_events, barrier=barrier), (0,) * 9 + (None,))(
-        arm, cp, c.steer, t, c.q, c.qd, scn.q_d, scn.dt, c.Mp_prev, approaching
+        arm, cp, c.steer, t, q_c, qd_c, scn.q_d, scn.dt, c.Mp_prev, approaching
     )
+    if scn.hw is not None:  # the controller decides at its updates only
+        events = C.only_where(events, jax.vmap(loop.tick, (0, None))(scn.hw, k))
     if APPROACH_LANES:  # the approach test on the rows that ask for it only
         no_push = (jnp.zeros_like(events.ask), jnp.zeros_like(events.v))
         push, dv = _on_event_lanes(
@@ -362,6 +374,11 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     st = _on_event_lanes(
         C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events, token=token
     )
+    if scn.hw is not None:
+        continuous = _any(scn.hw.period == 0)
+        return jax.vmap(partial(_advance_hw, record=record), (0, 0, 0, 0, None, None, 0))(
+            scn, c, ev, st, k, continuous, coef
+        )
     flags = Flags(
         steering=_any(_cycling(st)),
         disturbed=_any(scn.dist != 0) | _any(c.d_hat != 0),
@@ -381,13 +398,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     """
     dt = scn.dt
     t = k * dt
-    bad = ev.diverged
     m = scn.q0.shape[0] - 1
-    switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
-    # End of the first cycle: the PL coasts (u = 0) for the part of the step past T.
-    late = t - c.steer.t_c - c.steer.T
-    first_end = (c.steer.mode == C.STEER) & (c.steer.n_cycles == 1) & (late >= -1e-6 * dt)
-    pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
     # the cycle's input at the three stage times, once (every stage selects the half-cycle by the midpoint)
     t_mid = t + dt / 2
     zero = jnp.zeros_like(t)
@@ -403,20 +414,107 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     q, qd = rk4_step(
         _vector_field, t, (c.q, c.qd), dt, scn, st, c.d_hat, token, flags, coef, k1=(c.qd, qdd), inputs=plans
     )
-    new = ev._replace(
-        q=jnp.where(bad, c.q, q),
-        qd=jnp.where(bad, c.qd, qd),
+    new = _book(scn, c, ev, st, t, (q, qd), tau_a, jnp.stack(M_ctrl[-1]))
+    new = new._replace(
+        d_hat=C.when(flags.observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat)
+    )
+    out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
+    return new, out
+
+
+def _book(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, t, x, tau_a, Mp) -> Carry:
+    """The carry after a step from ``c`` to the state ``x`` in mode ``st``, with the applied
+    active torques ``tau_a`` (a list) and the passive row ``Mp`` of the controller's M:
+    the step's metrics on top of ``ev`` (those of the state at its start)."""
+    dt = scn.dt
+    bad = ev.diverged
+    switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
+    # End of the first cycle: the PL coasts (u = 0) for the part of the step past T.
+    late = t - c.steer.t_c - c.steer.T
+    first_end = (c.steer.mode == C.STEER) & (c.steer.n_cycles == 1) & (late >= -1e-6 * dt)
+    pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
+    return ev._replace(
+        q=jnp.where(bad, c.q, x[0]),
+        qd=jnp.where(bad, c.qd, x[1]),
         steer=st,  # a diverged row is frozen
         t_switch=_first(c.t_switch, switched, t),
         max_abs_tau=jnp.maximum(c.max_abs_tau, jnp.where(bad, 0.0, reduce(jnp.maximum, [jnp.abs(a) for a in tau_a]))),
         A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
         T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
-        Mp_prev=jnp.stack(M_ctrl[-1]),
+        Mp_prev=Mp,
     )
+
+
+def _advance_hw(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, continuous, coef, *, record):
+    """One trajectory of the loop with :class:`~pmlum_jax.loop.Hardware`: at a control update
+    the controller's torque from its view of the state (eq. 16 or the cycle's input, PFL on
+    its model, less the observer's estimate), through the actuators (noise, limit), held to
+    the next update; then one RK4 step of the plant (friction, pulses) under the motors' torque
+    (lagged). A continuous row (``control_period`` 0) evaluates the controller on the true
+    state at every RK4 stage, as :func:`_advance` does. ``continuous``: some row of the batch
+    is continuous (a batch-level flag; the result is the same)."""
+    hw, h, cp = scn.hw, c.hw, scn.ctrl
+    dt = scn.dt
+    t = k * dt
+    n = scn.q0.shape[0]
+    m = n - 1
+    now = loop.tick(hw, k)
+    plans = C.cycle_input(st, (t, t + dt / 2, t + dt), t + dt / 2)
+    arm_c, coef_c = controller_arm(scn), coef[0] if scn.arm_ctrl is None else coef[1]
+
+    def control(q, qd, plan):
+        """The controller at one state: ``(tau, v, M)``, the PFL torques (m,) on its model
+        before the observer's estimate, the commanded accelerations (m,) and its M."""
+        M, H = mass_bias_terms(arm_c, q, qd, coef=coef_c)
+        v = C.active_accel(cp, st, q, qd, scn.q_d, plan)
+        return jnp.stack(C.pfl(M, H, v)[0]), jnp.stack(v), M
+
+    # the sampled controller, at an update: the observer learns from the view's change over the period
+    tau_v, v_u, M_view = control(h.view_q, h.view_qd, plans[0])
+    period = jnp.maximum(hw.period, 1) * dt
+    observed = C.observer_update(
+        cp, st, c.d_hat, C.schur_active(M_view), h.qd_prev, h.view_qd[:m], h.v_hold, h.v_hold, period
+    )
+    d_hat = jnp.where(now & (k > 0) & (hw.period > 0), observed, c.d_hat)
+    cmd = jnp.where(now, actuator.command(hw.actuator, tau_v - d_hat, loop.draws(hw, k, n)[2]), h.cmd)
+
+    def torque(s, x, plan):
+        """The motors' torque ``s`` after the step start: the lagged command, or (a
+        continuous row) the controller's on the state ``x``, clipped."""
+        held = actuator.lagged(hw.actuator, h.tau_act, cmd, s)
+        limit = hw.actuator.tau_max
+        live = C.when(continuous, lambda: jnp.clip(control(*x, plan)[0] - c.d_hat, -limit, limit), held)
+        return jnp.where(hw.period == 0, live, held)
+
+    def field(s, x, plan):
+        d = jnp.where(s >= scn.dist_t0, scn.dist, 0.0)
+        tau = jnp.concatenate([torque(s - t, x, plan), jnp.zeros(1, dt.dtype)]) + d
+        return x[1], plant.accel(scn.arm, hw.plant, *x, tau + perturbation.torque(h.pulses, s), coef[0])
+
+    tau_a = torque(0.0, (c.q, c.qd), plans[0])
+    x = rk4_step(field, t, (c.q, c.qd), dt, inputs=plans)
+    Mp_view = jnp.where(now, jnp.stack(M_view[-1]), c.Mp_prev)
+    new = _book(scn, c, ev, st, t, x, [tau_a[i] for i in range(m)], Mp_view)
+
+    def at_true_state():
+        """A continuous row's M row and observer, at the true state, as in :func:`_advance`."""
+        _, v_true, M_true = control(c.q, c.qd, plans[0])
+        return jnp.stack(M_true[-1]), _observe(scn, st, c.d_hat, M_true, c.qd[:m], list(v_true), new)
+
+    Mp_true, d_true = C.when(continuous, at_true_state, (Mp_view, d_hat))
+    cont_row = hw.period == 0
     new = new._replace(
-        d_hat=C.when(flags.observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat)
+        Mp_prev=jnp.where(cont_row, Mp_true, Mp_view),
+        d_hat=jnp.where(cont_row, d_true, d_hat),
+        hw=h._replace(
+            cmd=cmd,
+            tau_act=actuator.lagged(hw.actuator, h.tau_act, cmd, dt),
+            v_hold=jnp.where(now, v_u, h.v_hold),
+            qd_prev=jnp.where(now, h.view_qd[:m], h.qd_prev),
+        ),
     )
+    tau = jnp.concatenate([tau_a, jnp.zeros(1, dt.dtype)])
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
     return new, out
 
@@ -620,15 +718,31 @@ def make_scenario(
     steer_start=False,
     dtype=None,
     profile="paper",
-    **ctrl,
+    noise_seed=0,
+    hardware=None,
+    hw_slots=None,
+    **options,
 ) -> Scenario:
-    """Validated :class:`Scenario`; ``profile`` and ``ctrl`` as in :func:`control_params`.
+    """Validated :class:`Scenario`; ``profile`` and the controller options as in
+    :func:`control_params`, the uncertainties (:data:`pmlum_jax.loop.HARDWARE`: friction,
+    sensors, actuators, control period, pulses) by name too.
 
     ``arm`` is the controller's model and, unless ``arm_plant`` is given, the plant too.
     ``dtype`` (e.g. ``jnp.float32``) casts every floating leaf; the default is float64.
-    Raises :class:`UserError` (a ``ValueError``) naming the offending field.
+    ``noise_seed``: the seed of the noise stream (that of row 0 of a sweep of this seed).
+    ``hardware``: True builds a :class:`~pmlum_jax.loop.Hardware` even with every
+    uncertainty off (None: only when one is on); ``hw_slots``: its delay buffer's length
+    (default: the delay + 1). Raises :class:`UserError` (a ``ValueError``) naming the offending field.
     """
     n = int(arm.m.shape[-1])
+    ctrl = {k: v for k, v in options.items() if k not in loop.BY_NAME}
+    values = loop.resolve(n, {k: v for k, v in options.items() if k in loop.BY_NAME})
+    dt = _scalar("dt", dt, positive=True)
+    loop.check(values, dt)
+    hw = None
+    if hardware or not loop.is_off(values):
+        slots = int(values["delay"]) + 1 if hw_slots is None else int(hw_slots)
+        hw = loop.build(values, dt, loop.noise_key(int(noise_seed), 0), slots)
     plant = arm if arm_plant is None else arm_plant
     if int(plant.m.shape[-1]) != n:
         raise UserError(f"'arm_plant' has {plant.m.shape[-1]} links, expected {n}")
@@ -641,8 +755,9 @@ def make_scenario(
         ctrl=control_params(n - 1, profile, **ctrl),
         dist=jnp.asarray(_vector("dist", dist, n)),
         dist_t0=jnp.asarray(_scalar("dist_t0", dist_t0)),
-        dt=jnp.asarray(_scalar("dt", dt, positive=True)),
+        dt=jnp.asarray(dt),
         steer_start=jnp.asarray(float(bool(steer_start))),
+        hw=hw,
     )
     return cast(scn, dtype) if dtype is not None else scn
 
@@ -662,6 +777,12 @@ class SimResult(NamedTuple):
 def simulate(scn: Scenario, t_final: float) -> SimResult:
     """Run one scenario for ``t_final`` seconds, recording the trajectory."""
     n_steps = n_steps_for(t_final, scn.dt)
+    if scn.hw is not None:
+        loop.check(
+            {"control_period": np.asarray(scn.hw.period) * float(scn.dt), "delay": scn.hw.sensor.delay},
+            float(scn.dt),
+            float(t_final),
+        )
     met, (q, qd, tau, mode, cycle) = rollout(scn, n_steps, True)
     q0 = np.asarray(scn.q0)[None]
     q_all = np.concatenate([q0, np.asarray(q)])

@@ -219,12 +219,13 @@ def test_the_readme_is_read_in_five_minutes():
         assert f"**{term}**" in glossary, term
 
 
-def test_readme_holds_exactly_the_generated_option_table():
-    from pmlum_jax.params import option_table
+def test_the_options_page_is_exactly_the_generated_one():
+    """docs/options.md, linked from the README, is what the declarations give
+    (``python -m analysis.options`` rewrites it)."""
+    from analysis.options import page
 
-    table = option_table()
-    assert table in README
-    assert README.count(table.splitlines()[0]) == 1  # and no other version of it
+    assert (ROOT / "docs" / "options.md").read_text() == page()
+    assert "(docs/options.md)" in README
 
 
 def test_readme_links_stay_inside_the_repository():

@@ -1,10 +1,12 @@
-"""Command-line flags of the controller parameters, derived from :data:`pmlum_jax.params.CONTROL`."""
+"""Command-line flags of the controller parameters and the uncertainties, derived from their
+declarations (:data:`pmlum_jax.params.CONTROL`, :data:`pmlum_jax.loop.HARDWARE`)."""
 
 from __future__ import annotations
 
 import argparse
 
 from ..errors import UserError
+from ..loop import HARDWARE
 from ..params import CONTROL, PROFILES
 
 
@@ -20,11 +22,13 @@ def _fmt(v):
     return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}"
 
 
-def add_control_options(p: argparse.ArgumentParser, skip=()):
-    """``--profile`` and one flag per controller parameter (default: the profile's value).
+def add_control_options(p: argparse.ArgumentParser, skip=(), hardware=False):
+    """``--profile`` and one flag per controller parameter (default: the profile's value),
+    and with ``hardware`` one per uncertainty (default: off; docs/options.md).
 
-    Gains take one value or one per active link; switches are ``--x`` / ``--no-x``.
-    ``--eta 'eta1 eta2'`` is kept as a shorthand for ``--eta1``, ``--eta2``.
+    Gains take one value or one per active link, per-joint options one or one per joint;
+    switches are ``--x`` / ``--no-x``. ``--eta 'eta1 eta2'`` is kept as a shorthand for
+    ``--eta1``, ``--eta2``.
     """
     p.add_argument(
         "--profile",
@@ -32,18 +36,21 @@ def add_control_options(p: argparse.ArgumentParser, skip=()):
         default=None,
         help="paper (the literal method, default) or robust (every remedy on); flags below override its values",
     )
-    for prm in CONTROL:
+    for prm in CONTROL + (HARDWARE if hardware else ()):
         if prm.name in skip:
             continue
         unit = f" [{prm.unit}]" if prm.unit else ""
-        text = f"{prm.doc}{unit}; paper {_fmt(prm.default)}, robust {_fmt(prm.value('robust'))}"
+        if prm in HARDWARE:
+            text = f"{prm.doc}{unit}; default {_fmt(prm.default)}"
+        else:
+            text = f"{prm.doc}{unit}; paper {_fmt(prm.default)}, robust {_fmt(prm.value('robust'))}"
         if prm.kind == "switch":
             p.add_argument(prm.flag, dest=prm.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
             p.add_argument(
                 prm.flag,
                 dest=prm.name,
-                type=floats if prm.kind == "gains" else float,
+                type=floats if prm.per_joint else float,
                 default=None,
                 help=text.replace("%", "%%"),
             )
@@ -52,8 +59,8 @@ def add_control_options(p: argparse.ArgumentParser, skip=()):
 
 
 def control_from_args(a, skip=()) -> dict:
-    """The controller parameters given on the command line (``None`` = not given)."""
-    given = {prm.name: getattr(a, prm.name) for prm in CONTROL if prm.name not in skip}
+    """The controller parameters and uncertainties given on the command line (``None`` = not given)."""
+    given = {prm.name: getattr(a, prm.name, None) for prm in CONTROL + HARDWARE if prm.name not in skip}
     eta = getattr(a, "eta", None) if "eta1" not in skip else None
     if eta is not None:
         if len(eta) != 2:

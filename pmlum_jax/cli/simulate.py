@@ -23,7 +23,7 @@ def add_case_options(p: argparse.ArgumentParser):
     g.add_argument("--qd", type=floats, help="target angles [rad]")
     g.add_argument("--target", type=floats, help="target endpoint 'x y' [m], solved by DE IK")
     p.add_argument("--ik-seed", type=int, default=0, help="seed of the DE IK (with --target)")
-    add_control_options(p)
+    add_control_options(p, hardware=True)
     p.add_argument("--q0-signs", type=floats, help="signs of the printed initial angles, e.g. '1 -1 1'")
     p.add_argument("--vel-sign", type=float, default=1.0, help="sign of case B's PL velocity (+1/-1)")
     p.add_argument("--dist", type=float, help="disturbance torque level [N m] (case C: 0.002)")

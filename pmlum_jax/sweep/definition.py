@@ -24,6 +24,7 @@ import pandas as pd
 import tomllib
 
 from ..errors import UserError
+from ..loop import HARDWARE, is_off
 from ..model import PRESETS, Arm
 from ..params import CONTROL, PROFILES, SCALARS, check_profile
 from ..simulation import n_steps_for
@@ -44,7 +45,8 @@ SCENARIO_KEYS = (
     "vel_sign",
 )
 PARAM_KEYS = ("profile",) + tuple(p.name for p in CONTROL)  # the keys of a parameter file's [base]
-BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS
+HW_KEYS = tuple(p.name for p in HARDWARE)  # the uncertainties (pmlum_jax.loop)
+BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS + HW_KEYS
 CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
 AXIS_KINDS = ("values", "linspace", "uniform", "normal")
 ARM_FIELDS = ("m", "L", "l", "J")
@@ -138,6 +140,25 @@ class SweepDefinition:
         """The axes drawn per row (``uniform``, ``normal``), in their order."""
         return [k for k, a in self.axes.items() if a.kind != "grid"]
 
+    @property
+    def hw_axes(self) -> list[str]:
+        """The axes that set an uncertainty (``viscous``, ``viscous_3``, ``delay``, ...)."""
+        return [k for k in self.axes if hw_option(k) is not None]
+
+    @property
+    def uses_hardware(self) -> bool:
+        """Whether the rows run the loop of :mod:`pmlum_jax.loop` (an uncertainty in
+        ``[base]`` or an axis): then every row does, with a delay buffer of :attr:`hw_slots`."""
+        return bool(self.hw_axes) or not is_off({k: v for k, v in self.base.items() if k in HW_KEYS})
+
+    @property
+    def hw_slots(self) -> int:
+        """The delay buffer's length: the largest delay of any row, plus one."""
+        delays = [float(self.base.get("delay", 0))]
+        if "delay" in self.axes:
+            delays.append(float(np.max(self.rows["delay"])))
+        return int(max(delays)) + 1
+
     @functools.cached_property
     def rows(self) -> pd.DataFrame:
         """One row per trajectory (:func:`pmlum_jax.sweep.rows.build_rows`)."""
@@ -155,9 +176,20 @@ class SweepDefinition:
         return self._bases[key]
 
 
+def hw_option(axis: str):
+    """The uncertainty an axis sets (``viscous_3`` -> ``viscous``), or None."""
+    name, _, idx = axis.rpartition("_")
+    if axis in HW_KEYS:
+        return axis
+    return name if name in HW_KEYS and idx.isdigit() and HARDWARE[HW_KEYS.index(name)].per_joint else None
+
+
 def axis_names(n: int) -> list[str]:
     m = n - 1
-    return (
+    hw = [p.name for p in HARDWARE] + [
+        f"{p.name}_{i}" for p in HARDWARE if p.per_joint for i in range(1, (m if p.kind == "gains" else n) + 1)
+    ]
+    return hw + (
         list(CATEGORICAL)
         + ["P", "D", "dist", "dist_t0", "model_error", "steer_start"]
         + [f"model_error_{f}" for f in ARM_FIELDS]

@@ -19,10 +19,13 @@ from ..cases import PAPER, disturbance_vector, paper_case
 from ..draws import row_draws
 from ..errors import UserError
 from ..ik import solve_ik
+from ..loop import BY_NAME as HW_BY_NAME
+from ..loop import check as check_hardware
+from ..loop import noise_key
 from ..model import Arm, scale_arm
-from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_values
+from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_column, check_values
 from ..simulation import cast, make_scenario
-from .definition import ARM_FIELDS, CATEGORICAL, PARAM_KEYS, SWITCH_NAMES
+from .definition import ARM_FIELDS, CATEGORICAL, HW_KEYS, PARAM_KEYS, SWITCH_NAMES, hw_option
 
 if TYPE_CHECKING:
     from .definition import SweepDefinition
@@ -109,9 +112,11 @@ def make_base_scenario(d: SweepDefinition, preset_name, case: str, profile: str)
     n = int(arm.m.shape[0])
     if "target" in base:
         kw["q_d"] = solve_ik(arm, base["target"], seed=int(base.get("ik_seed", 0))).q
-    for key in ("q0", "qd0", "q_d", "dist_t0", "steer_start") + tuple(p.name for p in CONTROL):
+    for key in ("q0", "qd0", "q_d", "dist_t0", "steer_start") + tuple(p.name for p in CONTROL) + HW_KEYS:
         if key in base:
             kw[key] = base[key]
+    if d.uses_hardware:
+        kw.update(hardware=True, hw_slots=d.hw_slots)
     mask = disturbance_vector(n, 1.0, dist_joints)
     if "dist" in base:
         kw["dist"] = float(base["dist"]) * mask
@@ -157,6 +162,8 @@ def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
         elif name == "dist_t0":
             batch = batch._replace(dist_t0=v)
     batch = batch._replace(q0=q0, qd0=qd0, ctrl=type(batch.ctrl)(**ctrl))
+    if batch.hw is not None:
+        batch = batch._replace(hw=_rows_hardware(d, rows, batch.hw))
     if model_error:
         nominal = batch.arm
         scale = {f: np.ones_like(getattr(nominal, f)) for f in ARM_FIELDS}
@@ -172,6 +179,28 @@ def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
     if d.run.float32:
         batch = cast(batch, np.float32)
     return batch, B
+
+
+def _rows_hardware(d: SweepDefinition, rows: pd.DataFrame, hw):
+    """The rows' :class:`~pmlum_jax.loop.Hardware`: the base's, the uncertainty axes written
+    into its leaves, and each row's noise stream (``loop.noise_key(seed, row)``)."""
+    stages = {name: getattr(hw, name)._asdict() for name in ("plant", "actuator", "sensor", "estimator", "pulses")}
+    where = {p: st for st, cfg in stages.items() for p in cfg}
+    period = np.asarray(hw.period)
+    for name in d.hw_axes:
+        option, v = hw_option(name), rows[name].to_numpy(dtype=float)
+        if option == "control_period":
+            period = np.round(v / d.run.dt).astype(np.int32)
+            continue
+        leaf = stages[where[option]][option] = np.array(stages[where[option]][option])
+        if name == option:
+            leaf[:] = v.reshape((-1,) + (1,) * (leaf.ndim - 1))
+        else:
+            leaf[:, int(name.rpartition("_")[2]) - 1] = v
+    keys = np.asarray(jax.vmap(lambda r: noise_key(d.seed, r))(rows["row"].to_numpy()))
+    return hw._replace(
+        **{name: type(getattr(hw, name))(**cfg) for name, cfg in stages.items()}, period=period, key=keys
+    )
 
 
 def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
@@ -195,12 +224,25 @@ def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
                 off = (v == 0) & profiles.map(on).to_numpy()
                 if off.any():
                     fail(key, f"= 0 contradicts profile '{profiles[off].iloc[0]}', which turns it on")
+        elif hw_option(name) is not None:
+            try:
+                check_column(HW_BY_NAME[hw_option(name)], v)
+            except UserError as e:
+                fail(key, str(e).split(" ", 1)[1])
         elif not np.all(np.isfinite(v)):
             fail(key, "must be finite")
         if name.startswith("model_error") and np.any(v <= -1):
             fail(key, f"must be > -1 (a relative error), got min {v.min():g}")
         if name == "dist_t0" and np.any(v < 0):
             fail(key, "must be >= 0")
+    if d.uses_hardware:
+        values = {k: d.base[k] for k in HW_KEYS if k in d.base}
+        values.update({hw_option(k): rows[k].to_numpy(float) for k in d.hw_axes})
+        where = {hw_option(k): f"axes.{k}" for k in d.hw_axes}
+        try:
+            check_hardware(values, d.run.dt, d.run.t_final, key=lambda name: f"'{where.get(name, 'base.' + name)}'")
+        except UserError as e:
+            fail(*str(e)[1:].split("' ", 1))
     errors = [k for k in d.axes if k.startswith("model_error")]
     if errors:
         for _, group in groups(d, rows):

@@ -1,0 +1,213 @@
+"""The closed loop as a real arm has it: sensor -> estimator -> controller -> actuator -> plant.
+
+The stages' options are declared in their modules (:mod:`~pmlum_jax.plant`,
+:mod:`~pmlum_jax.actuator`, :mod:`~pmlum_jax.sensor`, :mod:`~pmlum_jax.estimator`,
+:mod:`~pmlum_jax.perturbation`) and here (the control rate), each as a
+:class:`~pmlum_jax.params.Param`: keyword, sweep key and axis, CLI flag, accepted range,
+unit, doc and the table of docs/options.md. Every option is off by default; a scenario with
+every option off has no :class:`Hardware` (``None``, a static choice) and runs today's
+continuous loop, bit for bit.
+
+With a :class:`Hardware`, the controller runs every ``control_period`` on the measured,
+delayed state (:func:`sense`), its torque held between updates (zero-order hold); with
+``control_period = 0`` it is evaluated continuously on the true state, as without one (the
+sensor's, the estimator's and the actuator's lag and noise options need updates, so they need
+a ``control_period > 0``). Every random draw comes from the row's key and the step count
+(a counter-based stream, :func:`jax.random.fold_in`), so a row replays bit for bit alone, in
+any batch or chunking.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import actuator, estimator, perturbation, plant, sensor
+from .errors import UserError
+from .params import Param, check_param, config_type
+
+OPTIONS = (
+    Param(
+        "control_period",
+        0.0,
+        "s",
+        "the controller runs every control_period (a multiple of dt) on the measured state, "
+        "its torque held between updates; 0 = continuous evaluation on the true state",
+        lo=0,
+    ),
+)
+LoopCfg = config_type("LoopCfg", OPTIONS, "The control rate.")
+STAGES = {
+    "plant": plant.OPTIONS,
+    "actuator": actuator.OPTIONS,
+    "sensor": sensor.OPTIONS,
+    "estimator": estimator.OPTIONS,
+    "perturbation": perturbation.OPTIONS,
+    "control rate": OPTIONS,
+}
+HARDWARE = tuple(p for opts in STAGES.values() for p in opts)
+BY_NAME = {p.name: p for p in HARDWARE}
+# options that act at control updates: they need control_period > 0
+SAMPLED = ("lag", "tau_noise", "counts", "angle_noise", "vel_noise", "delay", "fd_velocity")
+NOISE_STREAM = 0x5E15  # the fold_in index of a row's noise stream (axes use 0, 1, 2, ...)
+PULSE_INDEX = 2**31 - 1  # the index of the pulses' draw in a row's noise stream (steps use 0, 1, 2, ...)
+
+
+class Hardware(NamedTuple):
+    """One row's uncertainties (a leading batch axis in a sweep): the stages' configs, the
+    control period in steps (0: continuous), the row's noise key and ``slots``, whose static
+    length (largest delay + 1) is the length of the sensor's delay buffer."""
+
+    plant: plant.PlantCfg
+    actuator: actuator.ActuatorCfg
+    sensor: sensor.SensorCfg
+    estimator: estimator.EstimatorCfg
+    pulses: perturbation.PulseCfg
+    period: jnp.ndarray
+    key: jnp.ndarray
+    slots: jnp.ndarray
+
+
+class HwState(NamedTuple):
+    """What the sampled loop carries from step to step: the controller's view of the state
+    (held between updates), the delay buffer, the last measured angles, the held torque
+    command, the motors' torque, the held accelerations and the view's active velocities at the
+    last update (the observer's), and the row's pulses."""
+
+    view_q: jnp.ndarray
+    view_qd: jnp.ndarray
+    buf: tuple
+    q_last: jnp.ndarray
+    cmd: jnp.ndarray
+    tau_act: jnp.ndarray
+    v_hold: jnp.ndarray
+    qd_prev: jnp.ndarray
+    pulses: perturbation.Pulses
+
+
+def defaults() -> dict:
+    return {p.name: p.default for p in HARDWARE}
+
+
+def is_off(values: dict) -> bool:
+    """Every option at its default (off) for every row (``values``: scalars or columns)."""
+    return all(np.all(np.asarray(v, float) == float(BY_NAME[k].default)) for k, v in values.items())
+
+
+def check(values: dict, dt, t_final=None, key=lambda name: f"'{name}'"):
+    """The cross-checks of the options (scalars or sweep columns of equal length): the control
+    period a whole multiple of dt, the options that act at updates only with a period, the
+    delay within the horizon. Raises a one-line :class:`UserError` naming ``key(option)``."""
+    period = np.asarray(values.get("control_period", 0.0), float)
+    steps = np.round(period / dt)
+    bad = np.abs(steps * dt - period) > 1e-9 * np.maximum(period, dt)
+    if np.any(bad):
+        got = np.broadcast_to(period, bad.shape)[bad].ravel()[0]
+        raise UserError(f"{key('control_period')} must be 0 or a whole multiple of dt = {dt:g} s, got {got:g}")
+    for name in SAMPLED:
+        on = np.asarray(values.get(name, 0.0), float) != 0  # each of them one number per row
+        if np.any(on & (period == 0)):
+            raise UserError(f"{key(name)} acts at control updates: it needs a control_period > 0 (a multiple of dt)")
+    if t_final is not None:
+        delay = np.asarray(values.get("delay", 0.0), float)
+        late = delay * period >= t_final
+        if np.any(late & (delay > 0)):
+            raise UserError(
+                f"{key('delay')} of {np.max(delay):g} control periods reaches past the horizon, {t_final:g} s"
+            )
+
+
+def resolve(n: int, given: dict) -> dict:
+    """Validated values of every option (the defaults, overridden by ``given``; ``None`` keeps
+    the default); per-joint options as arrays of n (joints) or n - 1 (active) entries."""
+    unknown = sorted(set(given) - set(BY_NAME))
+    if unknown:
+        raise UserError(f"unknown uncertainty option '{unknown[0]}'; accepted: {', '.join(BY_NAME)}")
+    out = {}
+    for p in HARDWARE:
+        v = given.get(p.name)
+        out[p.name] = check_param(p, p.default if v is None else v, n - 1)
+    return out
+
+
+def noise_key(seed: int, row: int):
+    """The noise stream of row ``row`` of seed ``seed``: ``fold_in(fold_in(PRNGKey(seed), row), NOISE_STREAM)``."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), row), NOISE_STREAM)
+
+
+def build(values: dict, dt: float, key, slots: int) -> Hardware:
+    """The :class:`Hardware` of validated ``values`` (:func:`resolve`; a leading batch axis
+    allowed, then ``key`` is one per row) with a delay buffer of ``slots`` readings."""
+
+    def cfg(cls, opts):
+        return cls(**{p.name: jnp.asarray(values[p.name], float) for p in opts})
+
+    period = np.round(np.asarray(values["control_period"], float) / dt).astype(np.int32)
+    return Hardware(
+        plant=cfg(plant.PlantCfg, plant.OPTIONS),
+        actuator=cfg(actuator.ActuatorCfg, actuator.OPTIONS),
+        sensor=cfg(sensor.SensorCfg, sensor.OPTIONS),
+        estimator=cfg(estimator.EstimatorCfg, estimator.OPTIONS),
+        pulses=cfg(perturbation.PulseCfg, perturbation.OPTIONS),
+        period=jnp.asarray(period),
+        key=jnp.asarray(key),
+        slots=jnp.zeros(period.shape + (slots,)),
+    )
+
+
+def init_state(hw: Hardware, q0, qd0) -> HwState:
+    """The loop's state at t = 0: the view and every slot of the delay buffer hold the
+    initial state (the arm was at rest there, or known), nothing is commanded yet."""
+    n, D = q0.shape[0], hw.slots.shape[0]
+    m = n - 1
+    zero = jnp.zeros(m, q0.dtype)
+    buf = (jnp.broadcast_to(q0, (D, n)), jnp.broadcast_to(qd0, (D, n)))
+    pulses = perturbation.draw(hw.pulses, jax.random.fold_in(hw.key, PULSE_INDEX), n)
+    return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m], pulses)
+
+
+def tick(hw: Hardware, k):
+    """Whether step ``k`` starts with a control update (always, for a continuous row)."""
+    return (hw.period == 0) | (k % jnp.maximum(hw.period, 1) == 0)
+
+
+def draws(hw: Hardware, k, n: int):
+    """The standard normal draws of step ``k``: angles (n), velocities (n), torques (n - 1)."""
+    xi = jax.random.normal(jax.random.fold_in(hw.key, k), (3 * n - 1,), dtype=hw.slots.dtype)
+    return xi[:n], xi[n : 2 * n], xi[2 * n :]
+
+
+def sense(hw: Hardware, h: HwState, q, qd, k, dt) -> HwState:
+    """The sensor and the estimator at step ``k`` from the true state ``(q, qd)``: at an
+    update, the view becomes the estimate of ``delay`` updates before; else it is held."""
+    xi_q, xi_v, _ = draws(hw, k, q.shape[0])
+    q_m, qd_m = sensor.measure(hw.sensor, q, qd, xi_q, xi_v)
+    est = estimator.estimate(hw.estimator, q_m, qd_m, h.q_last, hw.period * dt)
+    buf, (view_q, view_qd) = sensor.delayed(h.buf, est, hw.sensor.delay)
+    now = tick(hw, k)
+    new = h._replace(view_q=view_q, view_qd=view_qd, buf=buf, q_last=q_m)
+    return jax.tree.map(lambda a, b: jnp.where(now, a, b), new, h)
+
+
+def option_tables() -> str:
+    """The tables of docs/options.md: one per stage, from the declarations."""
+    from .params import option_table
+
+    def fmt(v):
+        return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}"
+
+    def axes(p):
+        return f"`{p.name}`" + (f", `{p.name}_i`" if p.per_joint else "")
+
+    out = ["## Controller", "", '`profile = "robust"` sets the robust column.', "", option_table()]
+    for stage, options in STAGES.items():
+        out += ["", f"## {stage[0].upper()}{stage[1:]}", ""]
+        out += ["| option (sweep key) | sweep axes | flag | unit | default | accepted | what it does |"]
+        out += ["|---|---|---|---|---|---|---|"]
+        for p in options:
+            cells = (f"`{p.name}`", axes(p), f"`{p.flag}`", p.unit or "-", fmt(p.default), p.accepted(), p.doc)
+            out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
