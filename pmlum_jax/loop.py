@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import actuator, estimator, perturbation, plant, sensor
+from .controllers import when
 from .errors import UserError
 from .params import Param, check_param, config_type
 
@@ -59,7 +60,8 @@ PULSE_INDEX = 2**31 - 1  # the index of the pulses' draw in a row's noise stream
 class Hardware(NamedTuple):
     """One row's uncertainties (a leading batch axis in a sweep): the stages' configs, the
     control period in steps (0: continuous), the row's noise key and ``slots``, whose static
-    length (largest delay + 1) is the length of the sensor's delay buffer."""
+    length (largest delay + 1) is the length of the sensor's delay buffer; ``drawn``: the
+    row's pulses, drawn once before a rollout (:func:`with_pulses`)."""
 
     plant: plant.PlantCfg
     actuator: actuator.ActuatorCfg
@@ -69,13 +71,14 @@ class Hardware(NamedTuple):
     period: jnp.ndarray
     key: jnp.ndarray
     slots: jnp.ndarray
+    drawn: perturbation.Pulses | None = None
 
 
 class HwState(NamedTuple):
     """What the sampled loop carries from step to step: the controller's view of the state
     (held between updates), the delay buffer, the last measured angles, the held torque
     command, the motors' torque, the held accelerations and the view's active velocities at the
-    last update (the observer's), and the row's pulses."""
+    last update (the observer's)."""
 
     view_q: jnp.ndarray
     view_qd: jnp.ndarray
@@ -85,7 +88,6 @@ class HwState(NamedTuple):
     tau_act: jnp.ndarray
     v_hold: jnp.ndarray
     qd_prev: jnp.ndarray
-    pulses: perturbation.Pulses
 
 
 def defaults() -> dict:
@@ -165,8 +167,12 @@ def init_state(hw: Hardware, q0, qd0) -> HwState:
     m = n - 1
     zero = jnp.zeros(m, q0.dtype)
     buf = (jnp.broadcast_to(q0, (D, n)), jnp.broadcast_to(qd0, (D, n)))
-    pulses = perturbation.draw(hw.pulses, jax.random.fold_in(hw.key, PULSE_INDEX), n)
-    return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m], pulses)
+    return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m])
+
+
+def with_pulses(hw: Hardware, n: int) -> Hardware:
+    """``hw`` with its row's pulses drawn (from the row's key, index :data:`PULSE_INDEX`)."""
+    return hw._replace(drawn=perturbation.draw(hw.pulses, jax.random.fold_in(hw.key, PULSE_INDEX), n))
 
 
 def tick(hw: Hardware, k):
@@ -174,22 +180,58 @@ def tick(hw: Hardware, k):
     return (hw.period == 0) | (k % jnp.maximum(hw.period, 1) == 0)
 
 
-def draws(hw: Hardware, k, n: int):
-    """The standard normal draws of step ``k``: angles (n), velocities (n), torques (n - 1)."""
-    xi = jax.random.normal(jax.random.fold_in(hw.key, k), (3 * n - 1,), dtype=hw.slots.dtype)
-    return xi[:n], xi[n : 2 * n], xi[2 * n :]
+def _mix(x):
+    """lowbias32 (C. Wellons' integer hash): a bijection of uint32 whose output bits each
+    depend on every input bit, the mixing step of :func:`draws`."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
 
 
-def sense(hw: Hardware, h: HwState, q, qd, k, dt) -> HwState:
+def draws(hw: Hardware, k, first: int, count: int, noisy=True):
+    """Draws ``first, ..., first + count - 1`` of step ``k``, standard normal (a step's are:
+    angles 0..n-1, velocities n..2n-1, torques 2n..3n-2).
+
+    Counter-based: draw ``j`` is the normal quantile of a uniform made by hashing (the row's
+    key, ``k``, ``j``), so it depends on nothing else (not on the batch, not on the draws
+    before). A hash of two rounds is about 10x cheaper per step than JAX's threefry on a
+    CPU, and its 24-bit uniforms reach 5.3 standard deviations, enough for sensor noise.
+    ``noisy`` False promises that no row of the batch has noise: then zeros (the same result).
+    """
+
+    def draw():
+        key = jax.random.key_data(hw.key) if jnp.issubdtype(hw.key.dtype, jax.dtypes.prng_key) else hw.key
+        j = jnp.arange(first, first + count, dtype=jnp.uint32)
+        h = _mix(_mix(key[0] ^ jnp.asarray(k).astype(jnp.uint32)) ^ key[1] ^ (j * jnp.uint32(0x9E3779B9)))
+        u = ((h >> 8).astype(jnp.float32) + 0.5) / 2**24  # in (0, 1)
+        return jax.scipy.special.ndtri(u).astype(hw.slots.dtype)
+
+    return when(noisy, draw, jnp.zeros(count, hw.slots.dtype))
+
+
+def noisy(hw: Hardware):
+    """Whether some row of a batch ``hw`` has angle, velocity and torque noise (three
+    batch-level flags of :func:`draws`)."""
+    return tuple(jnp.any(a != 0) for a in (hw.sensor.angle_noise, hw.sensor.vel_noise, hw.actuator.tau_noise))
+
+
+def sense(hw: Hardware, h: HwState, q, qd, k, dt, noise=True, barrier=None) -> HwState:
     """The sensor and the estimator at step ``k`` from the true state ``(q, qd)``: at an
-    update, the view becomes the estimate of ``delay`` updates before; else it is held."""
-    xi_q, xi_v, _ = draws(hw, k, q.shape[0])
-    q_m, qd_m = sensor.measure(hw.sensor, q, qd, xi_q, xi_v)
+    update, the view becomes the estimate of ``delay`` updates before; else it is held.
+    ``noise``: the flags of :func:`draws` for the angles and the velocities; ``barrier``: a
+    fusion barrier the reading passes (the batched step's; the result is the same)."""
+    barrier = barrier or (lambda x: x)
+    n = q.shape[0]
+    noise = (True, True) if noise is True else noise
+    xi_q, xi_v = draws(hw, k, 0, n, noise[0]), draws(hw, k, n, n, noise[1])
+    q_m, qd_m = barrier(sensor.measure(hw.sensor, q, qd, xi_q, xi_v))
     est = estimator.estimate(hw.estimator, q_m, qd_m, h.q_last, hw.period * dt)
     buf, (view_q, view_qd) = sensor.delayed(h.buf, est, hw.sensor.delay)
     now = tick(hw, k)
     new = h._replace(view_q=view_q, view_qd=view_qd, buf=buf, q_last=q_m)
-    return jax.tree.map(lambda a, b: jnp.where(now, a, b), new, h)
+    return barrier(jax.tree.map(lambda a, b: jnp.where(now, a, b), new, h))
 
 
 def option_tables() -> str:

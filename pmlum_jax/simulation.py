@@ -109,9 +109,16 @@ class Flags(NamedTuple):
     steering: jnp.ndarray  # some trajectory is in a cycle (u of eq. 33 is needed)
     disturbed: jnp.ndarray  # some trajectory has a disturbance or an observer estimate
     observing: jnp.ndarray  # some trajectory runs the disturbance observer (dob_tau > 0)
+    # with a Hardware (scn.hw; else all False):
+    continuous: object = False  # some trajectory evaluates its controller continuously (control_period 0)
+    sampled: object = False  # some trajectory has a control update at this step
+    rubbing: object = False  # some trajectory has joint friction
+    pulsing: object = False  # some trajectory has torque pulses
+    noisy: object = False  # some trajectory has torque noise
+    lagging: object = False  # some trajectory's motors lag
 
 
-def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: Flags, coef, full=True):
+def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: Flags, coef, hold=None, full=True):
     """Closed loop at one state: ``(qdd, tau_a, v, M_ctrl)``.
 
     ``v`` are the commanded active accelerations, ``tau_a`` the PFL torques that realise them
@@ -120,16 +127,21 @@ def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: 
     RK4 stages after the first), so with the exact model only the passive row of ``M`` and
     ``H`` is computed, and all of ``M`` only in the branch that adds a disturbance.
     ``coef``: :func:`_coefficients` of the scenario; ``plan``: the cycle's input at ``t``
-    (:func:`controllers.cycle_input`).
+    (:func:`controllers.cycle_input`). With a :class:`~pmlum_jax.loop.Hardware`, ``hold`` is
+    ``(cmd, tau_act, t0, pulses)``: the motors' torque is the command held since ``t0``
+    (:func:`~pmlum_jax.actuator.lagged`), or for a continuous row the controller's, clipped;
+    the plant adds its friction and the pulses.
     """
     q, qd = x
+    barrier = partial(materialize, token=token)
+    if scn.hw is not None:
+        return _hw_dynamics(t, x, plan, scn, st, d_hat, barrier, flags, coef, hold)
     v = C.active_accel(scn.ctrl, st, q, qd, scn.q_d, plan, flags.steering)
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     n = q.shape[0]
     # the kernel polynomials once (after their shared range reduction, once), then the
     # orientations once: XLA would repeat each in the fusion of every output that needs it
     # (a sine and a cosine each, every M and H entry)
-    barrier = partial(materialize, token=token)
     v, parts = barrier((v, [sincos_parts(q[j], barrier) for j in range(1, n)]))
     trig = barrier(relative_trig(q, parts))
     M, H = mass_bias_terms(scn.arm, q, qd, trig, coef[0])
@@ -157,6 +169,43 @@ def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: 
         rhs = barrier([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]])
         qdd = jnp.stack(solve_terms(M, rhs))
     return barrier(qdd), tau_a, v, M_ctrl
+
+
+def _terms(arm, q, qd, coef, barrier):
+    """``(trig, M, H)`` of ``arm`` at a state, each through the fusion ``barrier`` (the
+    kernel polynomials, the orientations, then M and H), as :func:`_dynamics` computes them."""
+    parts = barrier([sincos_parts(q[j], barrier) for j in range(1, q.shape[0])])
+    trig = barrier(relative_trig(q, parts))
+    return (trig, *barrier(mass_bias_terms(arm, q, qd, trig, coef)))
+
+
+def _hw_dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, barrier, flags: Flags, coef, hold):
+    """:func:`_dynamics` of the loop with a :class:`~pmlum_jax.loop.Hardware`: the plant under
+    the motors' torque (the held command through the lag, or for a continuous row the law at
+    this state, clipped), its friction and the pulses; ``hold`` is ``(cmd, tau_act, t0,
+    pulses)``. ``v`` and ``M_ctrl`` are the law's where a row of the batch is continuous
+    (else zeros and the plant's M, unused)."""
+    q, qd = x
+    hw, n = scn.hw, q.shape[0]
+    cmd, tau_act, t0, pulses = hold
+    trig, M, H = _terms(scn.arm, q, qd, coef[0], barrier)
+
+    def law():
+        v = C.active_accel(scn.ctrl, st, q, qd, scn.q_d, plan, flags.steering)
+        Mc, Hc = (M, H) if scn.arm_ctrl is None else barrier(mass_bias_terms(scn.arm_ctrl, q, qd, trig, coef[1]))
+        tau = jnp.stack(C.pfl(Mc, Hc, v)[0]) - d_hat
+        return jnp.clip(tau, -hw.actuator.tau_max, hw.actuator.tau_max), jnp.stack(v), Mc
+
+    held = C.when(flags.lagging, lambda: actuator.lagged(hw.actuator, tau_act, cmd, t - t0), cmd)
+    live, v, M_ctrl = barrier(C.when(flags.continuous, law, (held, jnp.zeros_like(held), M)))
+    tau = jnp.where(hw.period == 0, live, held)
+    zero = jnp.zeros_like(qd)
+    f = C.when(flags.rubbing, lambda: plant.friction(hw.plant, qd), zero)
+    p = C.when(flags.pulsing, lambda: perturbation.torque(pulses, t), zero)
+    d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
+    rhs = barrier([tau[i] + d[i] - H[i] + p[i] - f[i] for i in range(n - 1)] + [d[-1] - H[-1] + p[-1] - f[-1]])
+    qdd = jnp.stack(solve_terms(M, rhs))
+    return barrier(qdd), [tau[i] for i in range(n - 1)], [v[i] for i in range(n - 1)], M_ctrl
 
 
 def _coefficients(scn: Scenario):
@@ -347,7 +396,8 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     barrier = partial(materialize, token=token)
     q_c, qd_c = c.q, c.qd  # what the controller sees: the true state, or the sensors' (scn.hw)
     if scn.hw is not None:
-        c = c._replace(hw=jax.vmap(loop.sense, (0, 0, 0, 0, None, 0))(scn.hw, c.hw, c.q, c.qd, k, scn.dt))
+        sense = partial(loop.sense, noise=tuple(map(_any, loop.noisy(scn.hw)[:2])), barrier=barrier)
+        c = c._replace(hw=jax.vmap(sense, (0, 0, 0, 0, None, 0))(scn.hw, c.hw, c.q, c.qd, k, scn.dt))
         q_c, qd_c = c.hw.view_q, c.hw.view_qd
     ev = jax.vmap(partial(_state_events, barrier=barrier))(scn, c, t)
     approaching = False if APPROACH_LANES else _any(cp.approach > 0)
@@ -374,16 +424,21 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     st = _on_event_lanes(
         C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events, token=token
     )
-    if scn.hw is not None:
-        continuous = _any(scn.hw.period == 0)
-        return jax.vmap(partial(_advance_hw, record=record), (0, 0, 0, 0, None, None, 0))(
-            scn, c, ev, st, k, continuous, coef
-        )
     flags = Flags(
         steering=_any(_cycling(st)),
         disturbed=_any(scn.dist != 0) | _any(c.d_hat != 0),
         observing=_any(cp.dob_tau > 0),
     )
+    if scn.hw is not None:
+        hw = scn.hw
+        flags = flags._replace(
+            continuous=_any(hw.period == 0),
+            sampled=_any(jax.vmap(loop.tick, (0, None))(hw, k) & (hw.period > 0)),
+            rubbing=_any(hw.plant.viscous != 0) | _any(hw.plant.coulomb != 0),
+            pulsing=_any((hw.pulses.pulses > 0) & jnp.any(hw.pulses.pulse_amp != 0, axis=-1)),
+            noisy=_any(loop.noisy(hw)[2]),
+            lagging=_any(hw.actuator.lag > 0),
+        )
     return jax.vmap(partial(_advance, record=record, token=token), (0, 0, 0, 0, None, None, 0))(
         scn, c, ev, st, k, flags, coef
     )
@@ -408,18 +463,58 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
         lambda: barrier(C.cycle_input(st, (t, t_mid, t + dt), t_mid, barrier)),
         ((zero, zero, zero),) * 3,
     )
+    hold = None
+    if scn.hw is not None:  # the sampled controller's update, on its view of the state
+        h, d_sampled, Mp_sampled = _update(scn, c, st, plans[0], k, coef, flags, barrier)
+        hold = (h.cmd, c.hw.tau_act, t, scn.hw.drawn)
     # the first RK4 stage is the state at the step start: it also gives the applied torque
-    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), plans[0], scn, st, c.d_hat, token, flags, coef)
+    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), plans[0], scn, st, c.d_hat, token, flags, coef, hold)
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
     q, qd = rk4_step(
-        _vector_field, t, (c.q, c.qd), dt, scn, st, c.d_hat, token, flags, coef, k1=(c.qd, qdd), inputs=plans
+        _vector_field, t, (c.q, c.qd), dt, scn, st, c.d_hat, token, flags, coef, hold, k1=(c.qd, qdd), inputs=plans
     )
     new = _book(scn, c, ev, st, t, (q, qd), tau_a, jnp.stack(M_ctrl[-1]))
-    new = new._replace(
-        d_hat=C.when(flags.observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat)
-    )
+    observing = flags.observing if scn.hw is None else flags.observing & flags.continuous
+    new = new._replace(d_hat=C.when(observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat))
+    if scn.hw is not None:  # a sampled row keeps what its update decided
+        sampled = scn.hw.period > 0
+        new = new._replace(
+            d_hat=jnp.where(sampled, d_sampled, new.d_hat),
+            Mp_prev=jnp.where(sampled, Mp_sampled, new.Mp_prev),
+            hw=h._replace(
+                tau_act=C.when(flags.lagging, lambda: actuator.lagged(scn.hw.actuator, h.tau_act, h.cmd, dt), h.cmd)
+            ),
+        )
     out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
     return new, out
+
+
+def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Flags, barrier):
+    """A sampled row's control update at step ``k`` (its result held where it has none):
+    the observer learns from its view's change over the period (§7.3, with the held
+    accelerations), then the law (eq. 16 or the cycle's input, PFL on the controller's
+    model at the view, less the estimate) through the actuators' noise and limit.
+    Returns the loop state with the new command, the estimate and the M row of the view."""
+    hw, h, cp = scn.hw, c.hw, scn.ctrl
+    m = scn.q0.shape[0] - 1
+    now = loop.tick(hw, k) & (hw.period > 0)
+
+    def update():
+        coef_c = coef[0] if scn.arm_ctrl is None else coef[1]
+        _, M, H = _terms(controller_arm(scn), h.view_q, h.view_qd, coef_c, barrier)
+        v = C.active_accel(cp, st, h.view_q, h.view_qd, scn.q_d, plan)
+        period = jnp.maximum(hw.period, 1) * scn.dt
+        S = C.schur_active(M)
+        observed = C.observer_update(cp, st, c.d_hat, S, h.qd_prev, h.view_qd[:m], h.v_hold, h.v_hold, period)
+        d_hat = jnp.where(now & (k > 0), observed, c.d_hat)
+        xi = loop.draws(hw, k, 2 * m + 2, m, flags.noisy)
+        cmd = actuator.command(hw.actuator, jnp.stack(C.pfl(M, H, v)[0]) - d_hat, xi)
+        return cmd, jnp.stack(v), d_hat, jnp.stack(M[-1])
+
+    cmd, v, d_hat, Mp = C.when(flags.sampled, update, (h.cmd, h.v_hold, c.d_hat, c.Mp_prev))
+    keep = {"cmd": cmd, "v_hold": v, "qd_prev": h.view_qd[:m]}
+    h = h._replace(**{f: jnp.where(now, x, getattr(h, f)) for f, x in keep.items()})
+    return h, jnp.where(now, d_hat, c.d_hat), jnp.where(now, Mp, c.Mp_prev)
 
 
 def _book(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, t, x, tau_a, Mp) -> Carry:
@@ -444,79 +539,6 @@ def _book(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, t, x, tau_a, Mp)
         pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
         Mp_prev=Mp,
     )
-
-
-def _advance_hw(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, continuous, coef, *, record):
-    """One trajectory of the loop with :class:`~pmlum_jax.loop.Hardware`: at a control update
-    the controller's torque from its view of the state (eq. 16 or the cycle's input, PFL on
-    its model, less the observer's estimate), through the actuators (noise, limit), held to
-    the next update; then one RK4 step of the plant (friction, pulses) under the motors' torque
-    (lagged). A continuous row (``control_period`` 0) evaluates the controller on the true
-    state at every RK4 stage, as :func:`_advance` does. ``continuous``: some row of the batch
-    is continuous (a batch-level flag; the result is the same)."""
-    hw, h, cp = scn.hw, c.hw, scn.ctrl
-    dt = scn.dt
-    t = k * dt
-    n = scn.q0.shape[0]
-    m = n - 1
-    now = loop.tick(hw, k)
-    plans = C.cycle_input(st, (t, t + dt / 2, t + dt), t + dt / 2)
-    arm_c, coef_c = controller_arm(scn), coef[0] if scn.arm_ctrl is None else coef[1]
-
-    def control(q, qd, plan):
-        """The controller at one state: ``(tau, v, M)``, the PFL torques (m,) on its model
-        before the observer's estimate, the commanded accelerations (m,) and its M."""
-        M, H = mass_bias_terms(arm_c, q, qd, coef=coef_c)
-        v = C.active_accel(cp, st, q, qd, scn.q_d, plan)
-        return jnp.stack(C.pfl(M, H, v)[0]), jnp.stack(v), M
-
-    # the sampled controller, at an update: the observer learns from the view's change over the period
-    tau_v, v_u, M_view = control(h.view_q, h.view_qd, plans[0])
-    period = jnp.maximum(hw.period, 1) * dt
-    observed = C.observer_update(
-        cp, st, c.d_hat, C.schur_active(M_view), h.qd_prev, h.view_qd[:m], h.v_hold, h.v_hold, period
-    )
-    d_hat = jnp.where(now & (k > 0) & (hw.period > 0), observed, c.d_hat)
-    cmd = jnp.where(now, actuator.command(hw.actuator, tau_v - d_hat, loop.draws(hw, k, n)[2]), h.cmd)
-
-    def torque(s, x, plan):
-        """The motors' torque ``s`` after the step start: the lagged command, or (a
-        continuous row) the controller's on the state ``x``, clipped."""
-        held = actuator.lagged(hw.actuator, h.tau_act, cmd, s)
-        limit = hw.actuator.tau_max
-        live = C.when(continuous, lambda: jnp.clip(control(*x, plan)[0] - c.d_hat, -limit, limit), held)
-        return jnp.where(hw.period == 0, live, held)
-
-    def field(s, x, plan):
-        d = jnp.where(s >= scn.dist_t0, scn.dist, 0.0)
-        tau = jnp.concatenate([torque(s - t, x, plan), jnp.zeros(1, dt.dtype)]) + d
-        return x[1], plant.accel(scn.arm, hw.plant, *x, tau + perturbation.torque(h.pulses, s), coef[0])
-
-    tau_a = torque(0.0, (c.q, c.qd), plans[0])
-    x = rk4_step(field, t, (c.q, c.qd), dt, inputs=plans)
-    Mp_view = jnp.where(now, jnp.stack(M_view[-1]), c.Mp_prev)
-    new = _book(scn, c, ev, st, t, x, [tau_a[i] for i in range(m)], Mp_view)
-
-    def at_true_state():
-        """A continuous row's M row and observer, at the true state, as in :func:`_advance`."""
-        _, v_true, M_true = control(c.q, c.qd, plans[0])
-        return jnp.stack(M_true[-1]), _observe(scn, st, c.d_hat, M_true, c.qd[:m], list(v_true), new)
-
-    Mp_true, d_true = C.when(continuous, at_true_state, (Mp_view, d_hat))
-    cont_row = hw.period == 0
-    new = new._replace(
-        Mp_prev=jnp.where(cont_row, Mp_true, Mp_view),
-        d_hat=jnp.where(cont_row, d_true, d_hat),
-        hw=h._replace(
-            cmd=cmd,
-            tau_act=actuator.lagged(hw.actuator, h.tau_act, cmd, dt),
-            v_hold=jnp.where(now, v_u, h.v_hold),
-            qd_prev=jnp.where(now, h.view_qd[:m], h.qd_prev),
-        ),
-    )
-    tau = jnp.concatenate([tau_a, jnp.zeros(1, dt.dtype)])
-    out = (new.q, new.qd, tau, st.mode, st.n_cycles + st.n_approach) if record else None
-    return new, out
 
 
 def _final(scn: Scenario, c: Carry, n_steps: int) -> Carry:
@@ -563,6 +585,8 @@ def metrics(scn: Scenario, c: Carry) -> dict:
 def _run(scn: Scenario, n_steps: int, record: bool, token):
     """:func:`rollout` of a batch (leading axis on every leaf): one ``lax.scan`` of :func:`_step`."""
     coef = jax.vmap(_coefficients)(scn)  # once per row, outside the loop
+    if scn.hw is not None:  # the pulses too
+        scn = scn._replace(hw=jax.vmap(partial(loop.with_pulses, n=scn.q0.shape[-1]))(scn.hw))
     c, traj = jax.lax.scan(partial(_step, scn, coef, record, token), jax.vmap(_init)(scn), jnp.arange(n_steps))
     met = jax.vmap(lambda s, c: metrics(s, _final(s, c, n_steps)))(scn, c)
     return met, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj) if record else None)

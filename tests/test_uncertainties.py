@@ -273,3 +273,18 @@ def test_a_sweep_file_with_bad_uncertainties_is_refused_in_one_line(axes, messag
     with pytest.raises(UserError) as e:
         load_definition(d)
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_the_counter_based_noise_is_standard_normal_and_independent():
+    """loop.draws: 3000 steps x 8 draws of one row, against N(0, 1) (KS), with no correlation
+    from step to step or between draws; another row's stream differs."""
+    from scipy.stats import kstest
+
+    values = loop.resolve(3, {"control_period": 0.01, "angle_noise": 1e-3})
+    hw = loop.build(values, 0.01, loop.noise_key(0, 0), 1)
+    x = np.asarray(jax.vmap(lambda k: loop.draws(hw, k, 0, 8))(jnp.arange(3000)))
+    assert kstest(x.ravel(), "norm").pvalue > 1e-3
+    assert abs(x.mean()) < 0.03 and abs(x.std() - 1) < 0.03
+    assert abs(np.corrcoef(x[:-1, 0], x[1:, 0])[0, 1]) < 0.06 and abs(np.corrcoef(x[:, 0], x[:, 1])[0, 1]) < 0.06
+    other = hw._replace(key=loop.noise_key(0, 1))
+    assert not np.array_equal(np.asarray(loop.draws(other, 5, 0, 8)), x[5])
