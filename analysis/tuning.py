@@ -11,7 +11,9 @@ Writes ``tuning.md`` and ``tuning/`` (figures, CSVs and the parameter files
 are checkpointed under ``results/analysis/tuning`` (a re-run with the same definitions and
 settings resumes).
 
-    python -m analysis.tuning [--quick] [--out DIR]
+    python -m analysis.tuning [--quick] [--out DIR] [--figures]
+
+``--figures`` redraws the figures from the tables already in the output folder, without a rollout.
 """
 
 from __future__ import annotations
@@ -94,13 +96,11 @@ def sensitivity(res, pairs, n: int, rows: int) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def _sensitivity_figure(sens: pd.DataFrame, res):
+def _sensitivity_figure(sens: pd.DataFrame, space, x_es: dict):
     import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter
 
-    space = res["space"]
-    z_es = res["traces"][0].best_z
-    x_es, x0 = space.values(z_es), space.values(space.z0)
+    x0 = space.values(space.z0)
     slices = list(dict.fromkeys(sens["slice"]))
     cols = min(3, len(slices))
     nrow = -(-len(slices) // cols)
@@ -148,10 +148,10 @@ def _comparison_figure(tab: pd.DataFrame):
     ax.bar(x, tab["success"], color=colors)
     err = np.vstack([tab["success"] - tab["ci_lo"], tab["ci_hi"] - tab["success"]])
     ax.errorbar(x, tab["success"], yerr=np.clip(err, 0, None), fmt="none", ecolor="k", capsize=5)
-    lo = max(0.0, float(tab["ci_lo"].min()) - 0.03)
-    ax.set_ylim(lo, 1.004)
-    for xi, (k, n) in enumerate(zip(tab["converged"], tab["n"])):
-        ax.text(xi, lo + 0.004, f"{k}/{n}", ha="center", va="bottom", fontsize=8, color="w")
+    ax.set_ylim(0, 1.0)  # the whole scale: a zoom would make gaps of a few rows look large; the values say them
+    for xi, r in enumerate(tab.itertuples()):
+        text = f"{100 * r.success:.1f} %\n({100 * r.ci_lo:.1f}-{100 * r.ci_hi:.1f})\n{r.converged}/{r.n}"
+        ax.text(xi, 0.5, text, ha="center", va="center", fontsize=8, bbox=dict(fc="w", ec="none", alpha=0.85))
     ax.yaxis.set_major_formatter(PercentFormatter(1.0))
     ax.set_title("held-out success (95 % Wilson interval)", fontsize=10)
     bx.bar(x - 0.2, tab["t_conv_median"], 0.4, label="median", color="C2")
@@ -235,11 +235,22 @@ def _p(x) -> str:
 
 
 def main(argv=None) -> dict:
-    a = parser(__doc__).parse_args(argv)
+    p = parser(__doc__)
+    p.add_argument("--figures", action="store_true", help="only redraw the figures from the tables already written")
+    a = p.parse_args(argv)
     out = out_dir(a)
     d_out = out / NAME
     d_out.mkdir(exist_ok=True)
     s = settings(a.quick)
+    if a.figures:  # the figures again from the tables in d_out
+        mc_figures(d_out, s)
+        if (d_out / "paper_checks.csv").exists():
+            save(paper_progress_figure(pd.read_csv(d_out / "paper_checks.csv")), d_out / "paper_progress.png")
+        else:
+            print(f"paper_progress.png left as it is: {d_out} has no paper_checks.csv (a full run writes it)")
+        print(f"wrote the figures of {d_out}/ from its tables")
+        return {}
+
     clock = Timer()
     machine = cpu()
     work = None if a.quick else RESULTS / "analysis" / "tuning"
@@ -248,9 +259,7 @@ def main(argv=None) -> dict:
 
     # 1. Monte Carlo distribution
     mc = s["mc"]
-    d = load_definition(mc["sweep"])
-    if s["mc_run"]:
-        d = d.with_run(**s["mc_run"])
+    d, _ = mc_space(s)
     t = Timer()
     res = T.tune(
         d,
@@ -271,15 +280,11 @@ def main(argv=None) -> dict:
     space, traces = res["space"], res["traces"]
     pd.concat([T.history_frame(space, tr) for tr in traces]).to_csv(d_out / "history.csv", index=False)
     pd.concat([T.checks_frame(space, tr) for tr in traces]).to_csv(d_out / "checks.csv", index=False)
-    T.plot_progress(
-        space, traces, d_out / "progress.png", title=f"{d.name}: {len(res['pools']['train'])} training rows"
-    )
-    save(_comparison_figure(tab), d_out / "comparison.png")
     t = Timer()
     sens = sensitivity(res, s["slices"], s["grid"], s["slice_rows"])
     t_sens = t()
     sens.to_csv(d_out / "sensitivity.csv", index=False)
-    save(_sensitivity_figure(sens, res), d_out / "sensitivity.png")
+    mc_figures(d_out, s)
     first = _first_run(s)
     if first is not None:
         first.reset_index().to_csv(d_out / "comparison_first_run.csv", index=False)
@@ -294,7 +299,7 @@ def main(argv=None) -> dict:
     (d_out / "mc_aap1_robust.toml").write_text(T.tuned_toml(res["values"]["es"], "robust", info))
 
     # 2. the paper's cases
-    paper_rows, paper_traces = [], {}
+    paper_rows, paper_traces, paper_checks = [], {}, []
     t = Timer()
     for preset in s["presets"]:
         pw = None if work is None else work / "paper"
@@ -309,6 +314,10 @@ def main(argv=None) -> dict:
         pick = int(np.argmin(cost))
         tuned, values = checked[pick], T.base_values(sp, zs[pick], pool)
         paper_traces[preset] = (sp, tr, tr.checks[pick][0])
+        it, f, _ = zip(*tr.checks)
+        paper_checks.append(
+            pd.DataFrame(dict(preset=preset, iteration=it, objective=f, chosen=np.arange(len(it)) == pick))
+        )
         for (_, r0), (_, r1) in zip(base.iterrows(), tuned.iterrows()):
             paper_rows.append(
                 dict(
@@ -331,7 +340,8 @@ def main(argv=None) -> dict:
     t_paper = t()
     ptab = pd.DataFrame(paper_rows)
     ptab.to_csv(d_out / "paper_cases.csv", index=False)
-    _paper_progress(paper_traces, d_out / "paper_progress.png")
+    pd.concat(paper_checks).to_csv(d_out / "paper_checks.csv", index=False)
+    save(paper_progress_figure(pd.read_csv(d_out / "paper_checks.csv")), d_out / "paper_progress.png")
 
     lines = _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper, shipped)
     lines += footer(NAME, a.quick, clock())
@@ -340,24 +350,44 @@ def main(argv=None) -> dict:
     return dict(result=res, table=tab, sensitivity=sens, paper=ptab, page=out / f"{NAME}.md")
 
 
-def _paper_progress(paper_traces, path):
+def mc_space(s: dict):
+    """The Monte Carlo study's sweep definition and tuned space (no rollout)."""
+    d = load_definition(s["mc"]["sweep"])
+    d = d.with_run(**s["mc_run"]) if s["mc_run"] else d
+    return d, T.make_space(d, s["mc"]["names"])
+
+
+def mc_figures(d_out, s: dict):
+    """``progress.png``, ``comparison.png`` and ``sensitivity.png`` from the tables in
+    ``d_out`` (``history.csv``, ``checks.csv``, ``comparison.csv``, ``sensitivity.csv``): no rollout."""
+    d, space = mc_space(s)
+    history, checks = pd.read_csv(d_out / "history.csv"), pd.read_csv(d_out / "checks.csv")
+    title = f"{d.name}: {s['mc_settings']['train_rows']} training rows"
+    save(T.plot_progress(space, history, checks, title), d_out / "progress.png")
+    save(_comparison_figure(pd.read_csv(d_out / "comparison.csv")), d_out / "comparison.png")
+    x_es = T.chosen_checks(checks).set_index("method").loc["es", space.names].to_dict()
+    save(_sensitivity_figure(pd.read_csv(d_out / "sensitivity.csv"), space, x_es), d_out / "sensitivity.png")
+
+
+def paper_progress_figure(pc: pd.DataFrame):
+    """The checks of the paper-case tuning (``paper_checks.csv``: per preset its checks, the
+    kept one marked ``chosen``), no rollout."""
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
     fig, ax = plt.subplots(figsize=(7, 3.6), layout="constrained")
-    for i, (preset, (_, tr, chosen)) in enumerate(paper_traces.items()):
-        it, f, _ = zip(*tr.checks)
-        ax.plot(it, f, "o-", ms=3, color=f"C{i}", label=preset)
-        ax.plot(chosen, f[it.index(chosen)], "*", ms=12, color=f"C{i}", mec="k")
+    for i, (preset, g) in enumerate(pc.groupby("preset", sort=False)):
+        ax.plot(g["iteration"], g["objective"], "o-", ms=3, color=f"C{i}", label=preset)
+        kept = g[g["chosen"]]
+        ax.plot(kept["iteration"], kept["objective"], "*", ms=12, color=f"C{i}", mec="k")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("objective of the mean, 3 cases at the tuning step")
+    ax.set_ylabel("objective: mean of the\n3 cases at the tuning step")
     ax.plot([], [], "k*", ms=10, label="kept (best at the paper's step)")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("ES on the paper's cases, per preset", fontsize=10)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper, shipped=None) -> list[str]:
@@ -577,7 +607,8 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         + ": per preset, for `pmlum simulate --preset P --case C --dist-joints active --params FILE`.",
         "- [comparison.csv](tuning/comparison.csv), [history.csv](tuning/history.csv), "
         "[checks.csv](tuning/checks.csv), [sensitivity.csv](tuning/sensitivity.csv), "
-        "[paper_cases.csv](tuning/paper_cases.csv).",
+        "[paper_cases.csv](tuning/paper_cases.csv), [paper_checks.csv](tuning/paper_checks.csv) (every figure is "
+        "drawn from these tables: `python -m analysis.tuning --figures` redraws them without a rollout).",
         "",
         f"Machine: {machine_line(machine)}. Monte Carlo study wall time {fmt(t_mc)} s (with resumed "
         "checkpoints this is the comparison only).",

@@ -41,6 +41,31 @@ def fit_text(fig, text, width_in: float):
     return text
 
 
+def short_number(v: float) -> str:
+    """``v`` in the fewest significant digits (up to 10) that give it back: a tick's label."""
+    for digits in range(1, 11):
+        s = f"{v:.{digits}g}"
+        if abs(float(s) - v) <= 1e-9 * abs(v):
+            return f"{float(s):g}" if digits <= 6 else s  # 10, not 1e+01
+    return f"{v:.10g}"
+
+
+def log_ticks(axis):
+    """Labelled ticks of a log-scaled ``axis`` (``ax.xaxis`` or ``ax.yaxis``; call it once
+    the limits are final): 1, 2, 5 per decade over 20 x or more, 1, 2, 3, 5 over 4 x or more,
+    else about 4 evenly spaced round values; so at least two ticks are labelled, and no two
+    labels are equal."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
+
+    lo, hi = sorted(axis.axes.get_xlim() if axis is axis.axes.xaxis else axis.axes.get_ylim())
+    if hi >= 4 * lo:
+        axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0) if hi >= 20 * lo else (1.0, 2.0, 3.0, 5.0)))
+    else:
+        axis.set_major_locator(MaxNLocator(nbins=4, min_n_ticks=3))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: short_number(v)))
+    axis.set_minor_formatter(NullFormatter())
+
+
 def _robust_limit(v, pct=99.0, ratio=3.0):
     """Symmetric y-limit of ``v`` and its largest magnitude: the max, or the ``pct`` percentile
     of ``|v|`` (padded) when the max is more than ``ratio`` times that (a few spikes)."""

@@ -718,35 +718,62 @@ def history_frame(space: Space, trace: Trace) -> pd.DataFrame:
 
 def checks_frame(space: Space, trace: Trace) -> pd.DataFrame:
     rows = [dict(method=trace.method, iteration=it, validation=f, **space.values(z)) for it, f, z in trace.checks]
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=["method", "iteration", "validation", *space.names])
 
 
-def plot_progress(space: Space, traces: list, path, title=""):
+def chosen_checks(checks: pd.DataFrame) -> pd.DataFrame:
+    """Each method's chosen check (its output): the lowest finite validation objective, the
+    first of equals (as :func:`run_method` keeps it); one row per method, from :func:`checks_frame` rows."""
+    ok = checks[np.isfinite(checks["validation"].to_numpy(float))].reset_index(drop=True)
+    return ok.loc[ok.groupby("method", sort=False)["validation"].idxmin()].reset_index(drop=True)
+
+
+def plot_progress(space: Space, history: pd.DataFrame, checks: pd.DataFrame, title=""):
     """Objective per iteration (training minibatch, and validation checks) and the
-    parameters' paths, one panel per tuned option with its unit."""
-    from matplotlib.ticker import FormatStrFormatter, LogLocator, MaxNLocator, NullFormatter
+    parameters' paths, one panel per tuned option with its unit; each method's chosen check
+    is marked at its iteration. Drawn from the tables alone (:func:`history_frame`,
+    :func:`checks_frame` rows, as ``history.csv`` and ``checks.csv`` hold them). Returns the Figure."""
+    from matplotlib.ticker import MaxNLocator
 
-    from .plots import plt
+    from .plots import log_ticks, plt
 
+    methods = list(dict.fromkeys(history["method"]))
+    methods += [m for m in dict.fromkeys(checks["method"]) if m not in methods]
+    best = chosen_checks(checks).set_index("method")
     k = len(space.knobs)
     cols = min(4, k)
     rows_p = -(-k // cols)
     fig = plt.figure(figsize=(4.0 * max(cols, 2), 3.4 + 2.6 * rows_p), layout="constrained")
     gs = fig.add_gridspec(1 + rows_p, max(cols, 2), height_ratios=[1.3] + [1] * rows_p)
     ax = fig.add_subplot(gs[0, :])
-    for i, tr in enumerate(traces):
-        c = f"C{i}"
-        label = f"{LABELS[tr.method]}: training minibatch"
-        ax.plot(np.arange(1, tr.iterations + 1), tr.objective, color=c, lw=0.8, alpha=0.6, label=label)
-        if tr.checks:
-            it, f, _ = zip(*tr.checks)
-            ax.plot(it, f, "o-", color=c, lw=1.8, ms=4, label=f"{LABELS[tr.method]}: validation rows")
-    shown = [f for tr in traces for _, f, _ in tr.checks]
-    shown += [f for tr in traces if tr.method != "random" for f in tr.objective]
-    if shown:  # random search's minibatch best can be far above: keep the scale of the others
-        ax.set_ylim(0.9 * min(shown), 1.15 * max(shown))
+    ring = dict(ls="", marker="o", ms=11, mfc="none", mec="k", mew=1.3)
+    shown = []
+    for i, m in enumerate(methods):
+        h, c = history[history["method"] == m], checks[checks["method"] == m]
+        label = f"{LABELS[m]}: training minibatch"
+        ax.plot(h["iteration"] + 1, h["objective"], color=f"C{i}", lw=0.8, alpha=0.6, label=label)
+        if len(c):
+            ax.plot(
+                c["iteration"],
+                c["validation"],
+                "o-",
+                color=f"C{i}",
+                lw=1.8,
+                ms=4,
+                label=f"{LABELS[m]}: validation rows",
+            )
+        if m in best.index:
+            ax.plot(best.loc[m, "iteration"], best.loc[m, "validation"], **ring)
+        shown += [*h["objective"], *c["validation"]]
+    ax.plot([], [], **ring, label="chosen check: the method's output")
+    shown = np.asarray(shown, float)
+    shown = shown[np.isfinite(shown)]
+    if len(shown) and shown.min() > 0 and shown.max() > 3 * shown.min():  # random search's minibatch best
+        ax.set_yscale("log")
+        ax.set_ylim(0.9 * shown.min(), 1.1 * shown.max())
+        log_ticks(ax.yaxis)
     ax.set_xlabel("iteration")
-    ax.set_ylabel("objective (mean row score, lower is better)")
+    ax.set_ylabel("objective (mean row score,\nlower is better)")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0))  # beside the curves, not on them
@@ -754,24 +781,22 @@ def plot_progress(space: Space, traces: list, path, title=""):
         ax.set_title(title, fontsize=10)
     for j, kn in enumerate(space.knobs):
         bx = fig.add_subplot(gs[1 + j // cols, j % cols])
-        for i, tr in enumerate(traces):
-            if tr.path:
-                bx.plot(np.arange(tr.iterations), space.x(np.array(tr.path))[:, j], color=f"C{i}", lw=1.2)
-            if tr.best_z is not None:
-                bx.plot(tr.iterations, space.x(tr.best_z)[0, j], "o", color=f"C{i}", ms=5)
+        for i, m in enumerate(methods):
+            h, c = history[history["method"] == m], checks[checks["method"] == m]
+            end = c[c["iteration"] == len(h)]  # the check after the last iteration: where the path ends
+            it, x = (pd.concat([h[col], end[col]]) for col in ("iteration", kn.name))
+            bx.plot(it, x, color=f"C{i}", lw=1.2)
+            if m in best.index:
+                bx.plot(best.loc[m, "iteration"], best.loc[m, kn.name], "o", color=f"C{i}", ms=5, mec="k", mew=0.6)
         bx.axhline(kn.start, color="0.5", ls=":", lw=1)
         if kn.log:
             bx.set_yscale("log")
-            bx.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
-            bx.yaxis.set_major_formatter(FormatStrFormatter("%.2g"))
-            bx.yaxis.set_minor_formatter(NullFormatter())
+            log_ticks(bx.yaxis)
         bx.set_ylabel(f"{kn.name} [{kn.unit}]" if kn.unit else f"{kn.name} [-]")
         bx.set_xlabel("iteration")
         bx.xaxis.set_major_locator(MaxNLocator(integer=True))
         bx.grid(alpha=0.3)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 # --- one call: what pmlum tune runs --------------------------------------------------------
@@ -886,9 +911,15 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
                 write_toml(tr.method, tr, "complete", out / "tuned.toml")
         table.to_csv(out / "comparison.csv", index=False)
         (out / "comparison.md").write_text(table.to_markdown(index=False, floatfmt=".4g") + "\n")
-        pd.concat([history_frame(space, tr) for tr in traces]).to_csv(out / "history.csv", index=False)
-        pd.concat([checks_frame(space, tr) for tr in traces]).to_csv(out / "checks.csv", index=False)
-        plot_progress(space, traces, out / "progress.png", title=f"pmlum tune {d.name}")
+        history = pd.concat([history_frame(space, tr) for tr in traces])
+        checks = pd.concat([checks_frame(space, tr) for tr in traces])
+        history.to_csv(out / "history.csv", index=False)
+        checks.to_csv(out / "checks.csv", index=False)
+        from .plots import plt
+
+        fig = plot_progress(space, history, checks, title=f"pmlum tune {d.name}")
+        fig.savefig(out / "progress.png", dpi=110)
+        plt.close(fig)
         paths = {p.name: p for p in out.iterdir() if not p.name.startswith(("checkpoint", "."))}
     return dict(
         space=space,

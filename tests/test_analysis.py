@@ -192,3 +192,38 @@ def test_hlo_pass_seconds_reads_each_modules_span_from_the_xla_log():
     )
     spans = _hlo_pass_seconds(log)
     assert spans == pytest.approx({"jit_a": 0.5, "jit_b": 11.0})
+
+
+def _texts_inside(fig):
+    """Every axis label and title of ``fig`` lies wholly inside the figure (none clipped)."""
+    fig.canvas.draw()
+    r, box = fig.canvas.get_renderer(), fig.bbox
+    for ax in fig.axes:
+        for t in (ax.title, ax.xaxis.label, ax.yaxis.label):
+            if t.get_text():
+                bb = t.get_window_extent(r)
+                assert box.x0 <= bb.x0 and bb.x1 <= box.x1 and box.y0 <= bb.y0 and bb.y1 <= box.y1, t.get_text()
+
+
+def test_tuning_figures_from_their_tables_are_whole_and_unzoomed():
+    """The comparison's success axis runs over 0-100 % (it started at 92 %, which made gaps of
+    a few rows look large) and says each value; the paper-case figure, drawn from its table,
+    clips no label (its y label ran past the top)."""
+    import matplotlib.pyplot as plt
+
+    from analysis import tuning
+
+    tab = pd.DataFrame(
+        dict(setting=["defaults", "es"], success=[0.964, 0.991], ci_lo=[0.95, 0.983], ci_hi=[0.974, 0.995])
+    ).assign(converged=[987, 1015], n=1024, t_conv_median=[96.8, 72.5], t_conv_p95=[152.3, 116.8], tau_p95=[3.9, 3.1])
+    fig = tuning._comparison_figure(tab)
+    assert fig.axes[0].get_ylim() == (0.0, 1.0)
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert any("96.4 %" in t and "987/1024" in t for t in texts) and any("99.1 %" in t for t in texts)
+    pc = pd.DataFrame(dict(preset=["AAP1"] * 3 + ["AAP2"] * 3, iteration=[0, 5, 10] * 2))
+    pc = pc.assign(objective=[0.6, 0.5, 0.55, 3.0, 0.7, 0.72], chosen=[False, True, False, False, False, True])
+    fig = tuning.paper_progress_figure(pc)
+    _texts_inside(fig)
+    stars = [ln for ln in fig.axes[0].lines if ln.get_marker() == "*" and len(ln.get_xdata())]
+    assert [(ln.get_xdata()[0], ln.get_ydata()[0]) for ln in stars] == [(5, 0.5), (10, 0.72)]
+    plt.close("all")

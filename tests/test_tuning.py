@@ -10,6 +10,7 @@ import os
 import signal
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy.stats import norm
 
@@ -112,6 +113,78 @@ def test_row_scores():
     met["max_abs_tau"] = np.array([1.0, np.nan, np.inf, 5.0, 1.0])  # diverged rows: a failure's cost, finite
     s = T.row_scores(met, T.Objective(t_final=200.0, tau_max=2.0))
     np.testing.assert_allclose(s, [0.25, 0.5 + 3.0, 3.5 + 3.0, 3.0 + 1.5, 4.0])
+
+
+def _fake_tables(space, iters, best_at, scale=None):
+    """``history.csv`` and ``checks.csv`` of a run per method without a rollout: each
+    method's validation is lowest at iteration ``best_at[method]`` (0.5; a later check ties
+    it), and its minibatch objective is ``scale[method]`` times the others'."""
+    rng = np.random.default_rng(0)
+    traces = []
+    for m, best in best_at.items():
+        tr, z = T.Trace(m), space.z0.copy()
+        for it in range(iters + 1):
+            f = 0.5 if it in (best, iters) else 1.0
+            tr.checks.append((it, f, z.copy()))
+            if f < tr.best_f:  # what run_method keeps
+                tr.best_f, tr.best_z = f, z.copy()
+            if it < iters:
+                tr.path.append(z.copy())
+                tr.objective.append((scale or {}).get(m, 1.0) * (1.0 + 0.01 * rng.standard_normal()))
+                z = z + 0.03 * rng.standard_normal(z.size)
+        traces.append(tr)
+    frames = [pd.concat([f(space, tr) for tr in traces]) for f in (T.history_frame, T.checks_frame)]
+    return traces, *frames
+
+
+def _labels(ax):
+    """The labels of the y ticks inside the axis' limits, as drawn."""
+    ax.figure.canvas.draw()
+    lo, hi = sorted(ax.get_ylim())
+    return [t.get_text() for t, v in zip(ax.get_yticklabels(), ax.get_yticks()) if lo <= v <= hi and t.get_text()]
+
+
+def test_progress_figure_marks_each_chosen_check_where_it_was_made():
+    """Each method's output is drawn at the iteration of its chosen check (it was drawn at the
+    last iteration), on the parameter panels and the objective panel; every line lies inside
+    the objective panel (random search's minibatch best ran off its top)."""
+    d = load_definition(TINY)
+    space = T.make_space(d, ["eta1", "P", "e1"], None, T.Pool.draw(d, 1, 0))
+    best_at = {"es": 2, "cma": 4, "random": 1}
+    traces, history, checks = _fake_tables(space, 4, best_at, scale={"random": 6.0})
+    chosen = T.chosen_checks(checks).set_index("method")
+    for tr in traces:  # the chosen check is run_method's best: the first of equal minima
+        assert chosen.loc[tr.method, "iteration"] == best_at[tr.method]
+        np.testing.assert_allclose(chosen.loc[tr.method, space.names], space.x(tr.best_z)[0], rtol=1e-5)
+    fig = T.plot_progress(space, history, checks)
+    obj, *panels = fig.axes[: 1 + len(space.knobs)]
+    rings = {
+        (ln.get_xdata()[0], ln.get_ydata()[0]) for ln in obj.lines if ln.get_mfc() == "none" and len(ln.get_xdata())
+    }
+    assert rings == {(best_at[m], chosen.loc[m, "validation"]) for m in best_at}
+    for ax, name in zip(panels, space.names):
+        for i, m in enumerate(best_at):
+            dots = [ln for ln in ax.lines if ln.get_color() == f"C{i}" and len(ln.get_xdata()) == 1]
+            assert [(ln.get_xdata()[0], ln.get_ydata()[0]) for ln in dots] == [(best_at[m], chosen.loc[m, name])], (
+                name,
+                m,
+            )
+    lo, hi = obj.get_ylim()
+    ys = np.concatenate([ln.get_ydata() for ln in obj.lines if len(ln.get_xdata())])
+    assert lo <= ys.min() and ys.max() <= hi
+
+
+def test_progress_figure_of_a_short_run_labels_its_ticks_apart():
+    """A 3-iteration run moves each option a little: every panel, log-scaled or not, shows at
+    least two labelled ticks and no label twice (it showed 1.8, 1.8, 1.7, ... and one tick)."""
+    d = load_definition(TINY)
+    space = T.make_space(d, ["P", "D", "e1", "eta1"], None, T.Pool.draw(d, 1, 0))
+    _, history, checks = _fake_tables(space, 3, {"es": 2, "cma": 3})
+    fig = T.plot_progress(space, history, checks)
+    assert [ax.get_yscale() for ax in fig.axes[1:5]] == ["log", "log", "log", "linear"]
+    for ax in fig.axes[:5]:
+        labels = _labels(ax)
+        assert len(labels) >= 2 and len(set(labels)) == len(labels), (ax.get_ylabel(), labels)
 
 
 @pytest.fixture(scope="module")
