@@ -10,7 +10,9 @@ one-cycle map, through :mod:`pmlum_jax.roa`.
 
 Writes ``roa.md``, ``roa/*.png`` and ``roa/*.csv``.
 
-    python -m analysis.roa [--quick] [--out DIR]
+    python -m analysis.roa [--quick] [--out DIR] [--figures]
+
+``--figures`` redraws the figures from the tables already in the output folder, without a simulation.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import pandas as pd
 from pmlum_jax.roa import (
     MIN_STEPS_PER_CYCLE,
     N_CYCLES_MAX,
+    NOT_ADMISSIBLE,
     failure_table,
     initial_angle_map,
     one_cycle_map,
@@ -28,6 +31,7 @@ from pmlum_jax.roa import (
     plot_one_cycle,
     plot_roa,
     roa_map,
+    s_b_mask,
     summarize_one_cycle,
     summarize_roa,
     velocity_grid,
@@ -51,13 +55,19 @@ def _pct(x) -> str:
 
 
 def main(argv=None) -> dict:
-    a = parser(__doc__).parse_args(argv)
+    p = parser(__doc__)
+    p.add_argument("--figures", action="store_true", help="only redraw the figures from the tables already written")
+    a = p.parse_args(argv)
     out = out_dir(a)
     fig_dir = out / NAME
     fig_dir.mkdir(exist_ok=True)
+    s = settings(a.quick)
+    if a.figures:
+        figures(fig_dir, s)
+        print(f"wrote the figures of {fig_dir}/ from its tables")
+        return {}
     work = work_dir(a, out, NAME)
     sub = lambda name: None if work is None else work / name  # noqa: E731
-    s = settings(a.quick)
     clock = Timer()
     q, v = pl_angle_grid(s["nq"]), velocity_grid(s["nv"], s["vmax"])
     times = {}
@@ -116,16 +126,7 @@ def main(argv=None) -> dict:
         ("one_cycle_summary", soc),
     ):
         df.to_csv(fig_dir / f"{name}.csv", index=False)
-    save(plot_roa(pvp, value="cycles"), fig_dir / "pvp_circle.png")
-    save(plot_roa(pvp, value="cycles", zoom=True), fig_dir / "pvp_zoom_cycles.png")
-    save(plot_roa(pvp, value="log10_error", zoom=True), fig_dir / "pvp_zoom_error.png")
-    for df, name, label in ((lit, "literal", "literal method (profile paper)"), (rob, "robust", "robust profile")):
-        title = (
-            f"{PRESET} case A, full two-stage run, {label}\ndt {s['dt']:g} s, horizon {s['t_angles']:g} s\n"
-            f"converged = in tolerance from t_converged to the horizon, <= {N_CYCLES_MAX} cycles"
-        )
-        save(plot_roa(df, value="status", title=title), fig_dir / f"initial_angles_{name}.png")
-    save(plot_one_cycle(oc), fig_dir / "one_cycle.png")
+    figures(fig_dir, s)
 
     lines = page(s, pvp, summ, ft, lit, rob, s_lit, s_rob, oc, soc, times)
     lines += footer(NAME, a.quick, clock())
@@ -134,6 +135,42 @@ def main(argv=None) -> dict:
     return dict(
         pvp=pvp, summary=summ, literal=lit, robust=rob, one_cycle=oc, one_cycle_summary=soc, page=out / f"{NAME}.md"
     )
+
+
+def whole_plane(adm: pd.DataFrame, s: dict) -> pd.DataFrame:
+    """The PVP map over its whole grid from the table of its admissible cells
+    (``pvp_admissible.csv``): the other cells are not simulated, not admissible."""
+    q, v = pl_angle_grid(s["nq"]), velocity_grid(s["nv"], s["vmax"])
+    grid = pd.concat(
+        pd.DataFrame(dict(eta1=e1, eta2=e2, q20=np.repeat(q, len(v)), v0=np.tile(v, len(q)))) for e1, e2 in ETAS
+    )
+    df = grid.merge(adm, on=["eta1", "eta2", "q20", "v0"], how="left", validate="one_to_one")
+    if df["admissible"].notna().sum() != len(adm):
+        raise ValueError("pvp_admissible.csv holds cells off the study's grid: other settings?")
+    for c in ("q2d", "preset", "dt", "t_final", "n_cycles_max"):
+        df[c] = adm[c].iloc[0]
+    done = {"status": NOT_ADMISSIBLE, "outcome": NOT_ADMISSIBLE, "resolved": True}
+    df = df.fillna(done | dict.fromkeys(("admissible", "simulated", "converged", "held", "reached"), False))
+    df = df.infer_objects()
+    if not np.array_equal(df["admissible"], s_b_mask(df["q20"], df["v0"], df["q2d"].iloc[0])):
+        raise ValueError("pvp_admissible.csv: its admissible cells are not S_b's (eq. 45)")
+    return df.assign(step_q20=q[1] - q[0], step_v0=v[1] - v[0])
+
+
+def figures(fig_dir, s: dict):
+    """Every figure of the page from the tables in ``fig_dir`` (no simulation)."""
+    pvp = whole_plane(pd.read_csv(fig_dir / "pvp_admissible.csv"), s)
+    save(plot_roa(pvp, value="cycles"), fig_dir / "pvp_circle.png")
+    save(plot_roa(pvp, value="cycles", zoom=True), fig_dir / "pvp_zoom_cycles.png")
+    save(plot_roa(pvp, value="log10_error", zoom=True), fig_dir / "pvp_zoom_error.png")
+    for name, label in (("literal", "literal method (profile paper)"), ("robust", "robust profile")):
+        title = (
+            f"{PRESET} case A, full two-stage run, {label}\ndt {s['dt']:g} s, horizon {s['t_angles']:g} s\n"
+            f"converged = in tolerance from t_converged to the horizon, <= {N_CYCLES_MAX} cycles"
+        )
+        df = pd.read_csv(fig_dir / f"initial_angles_{name}.csv")
+        save(plot_roa(df, value="status", title=title), fig_dir / f"initial_angles_{name}.png")
+    save(plot_one_cycle(pd.read_csv(fig_dir / "one_cycle.csv")), fig_dir / "one_cycle.png")
 
 
 def _eta_row(summ, e):

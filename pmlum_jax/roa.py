@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import contourpy
 import matplotlib
 
 matplotlib.use("Agg")
@@ -81,8 +82,15 @@ def _etas(etas) -> list[tuple[float, float]]:
     return out
 
 
+def _step(grid) -> float:
+    """The spacing of a grid (its smallest), NaN for a single value: a map cell's width."""
+    g = np.unique(np.asarray(grid, float))
+    return float(np.diff(g).min()) if len(g) > 1 else np.nan
+
+
 def _grid_cells(x, y, etas, xname, yname) -> pd.DataFrame:
-    """Cartesian cells (eta pair outermost, then x, then y), one row each."""
+    """Cartesian cells (eta pair outermost, then x, then y), one row each; ``step_<name>``
+    holds each grid's spacing, so a map of a few of its cells keeps their width."""
     etas = _etas(etas)
     e, X, Y = np.meshgrid(np.arange(len(etas)), np.asarray(x, float), np.asarray(y, float), indexing="ij")
     e = e.ravel()
@@ -92,6 +100,8 @@ def _grid_cells(x, y, etas, xname, yname) -> pd.DataFrame:
             "eta2": np.array([p[1] for p in etas])[e],
             xname: X.ravel(),
             yname: Y.ravel(),
+            f"step_{xname}": _step(x),
+            f"step_{yname}": _step(y),
         }
     )
 
@@ -180,7 +190,7 @@ def roa_map(
     in all), ``held`` (status converged, without the cycle budget), ``reached`` (the box
     entered at some step, ``t_first_entry`` finite), ``outcome`` (converged / failed /
     still_steering at the horizon / not_admissible), ``steps_per_cycle`` and
-    ``resolved`` (first period >= 20 steps), ``n_cycles_pred`` (cycles the nilpotent model
+    ``resolved`` (first period >= 20 steps), ``step_q20``, ``step_v0`` (the grids' spacings), ``n_cycles_pred`` (cycles the nilpotent model
     needs: error and velocity shrink by eta1, eta2 per cycle), ``rel_pos`` (0 at the
     quadrant edge +-pi/2 the PL enters from, 1 at q2d).
     """
@@ -502,12 +512,37 @@ def outcome_category(g: pd.DataFrame) -> pd.Series:
     return pd.Series(np.where(cat == "", None, cat), index=g.index, dtype=object)
 
 
-def _edges(x) -> np.ndarray:
-    x = np.unique(np.asarray(x, float))
-    if len(x) == 1:
-        return np.array([x[0] - 0.5, x[0] + 0.5])
-    mid = (x[1:] + x[:-1]) / 2
-    return np.concatenate([[2 * x[0] - mid[0]], mid, [2 * x[-1] - mid[-1]]])
+def _edges(g: pd.DataFrame, x: str) -> np.ndarray:
+    """Cell edges along column ``x`` of ``g``: midway between its values; a single value
+    gets the grid's width (``step_<x>``, where the frame holds it)."""
+    v = np.unique(np.asarray(g[x], float))
+    if len(v) == 1:
+        h = float(g[f"step_{x}"].iloc[0]) if f"step_{x}" in g else np.nan
+        h = h if np.isfinite(h) else 1.0
+        return np.array([v[0] - h / 2, v[0] + h / 2])
+    mid = (v[1:] + v[:-1]) / 2
+    return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+
+
+def _full_circle(e) -> bool:
+    """Cell edges ``e`` of an angle axis cover the whole circle."""
+    return len(e) > 2 and bool(np.isclose(e[-1] - e[0], 2 * np.pi))
+
+
+def _around_the_circle(e, Z, axis):
+    """Edges and values of an angle axis whose cells cover the whole circle, one of them
+    across +-pi: that cell is drawn again on the other side, so [-pi, pi] is covered."""
+    if _full_circle(e) and e[-1] > np.pi:
+        return np.concatenate([[e[-2] - 2 * np.pi], e]), np.concatenate([np.take(Z, [-1], axis), Z], axis)
+    if _full_circle(e) and e[0] < -np.pi:
+        return np.concatenate([e, [e[1] + 2 * np.pi]]), np.concatenate([Z, np.take(Z, [0], axis)], axis)
+    return e, Z
+
+
+def _angle_limits(e):
+    """Axis limits of an angle axis with cell edges ``e``: [-pi, pi] for the whole circle,
+    else the cells' extent within it."""
+    return (-np.pi, np.pi) if _full_circle(e) else (max(float(e[0]), -np.pi), min(float(e[-1]), np.pi))
 
 
 def _pivot(g: pd.DataFrame, x: str, y: str, values) -> np.ndarray:
@@ -518,18 +553,41 @@ def _pivot(g: pd.DataFrame, x: str, y: str, values) -> np.ndarray:
     return Z
 
 
-def _mesh(ax, g, x, y, values, **kw):
-    Z = np.ma.masked_invalid(_pivot(g, x, y, values))
-    return ax.pcolormesh(_edges(g[x]), _edges(g[y]), Z, shading="flat", **kw)
+def _mesh(ax, g, x, y, values, angles=(), **kw):
+    """The cells of ``g`` coloured by ``values``; the columns in ``angles`` are angle axes
+    (:func:`_around_the_circle`)."""
+    xe, ye, Z = _edges(g, x), _edges(g, y), _pivot(g, x, y, values)
+    if x in angles:
+        xe, Z = _around_the_circle(xe, Z, 1)
+    if y in angles:
+        ye, Z = _around_the_circle(ye, Z, 0)
+    return ax.pcolormesh(xe, ye, np.ma.masked_invalid(Z), shading="flat", **kw)
 
 
-def _solid(ax, g, x, y, mask, color):
-    _mesh(ax, g, x, y, np.where(mask, 1.0, np.nan), cmap=ListedColormap([color]), vmin=0, vmax=2)
+def _solid(ax, g, x, y, mask, color, angles=()):
+    return _mesh(ax, g, x, y, np.where(mask, 1.0, np.nan), angles, cmap=ListedColormap([color]), vmin=0, vmax=2)
+
+
+def _s_b_region(xe, ye, q2d):
+    """S_b (eq. 45) over the box of edges ``xe`` x ``ye`` as a sampled mask ``(Q, V, M)`` and
+    as a closed Path (data coordinates) to draw it or clip to it. The samples straddle its
+    possible sides (q2d, the quadrant edges, v0 = 0) by 1e-9, so the boundary is exact there."""
+    from matplotlib.path import Path
+
+    sides = np.array([q2d, -np.pi, -np.pi / 2, 0.0, np.pi / 2, np.pi])
+    q = np.union1d(np.linspace(xe[0], xe[-1], 400), (sides[:, None] + [-1e-9, 1e-9]).ravel())
+    v = np.union1d(np.linspace(ye[0], ye[-1], 100), [-1e-9, 1e-9])
+    q, v = q[(q >= xe[0]) & (q <= xe[-1])], v[(v >= ye[0]) & (v <= ye[-1])]
+    Q, V = np.meshgrid(q, v)
+    M = s_b_mask(Q, V, q2d).astype(float)
+    points, codes = contourpy.contour_generator(Q, V, M, fill_type="OuterCode").filled(0.5, 1.5)
+    path = Path(np.concatenate(points), np.concatenate(codes)) if points else None
+    return (Q, V, M), path
 
 
 def _zoom_box(g, x, y):
     """Bounding box of the admissible cells, one cell and 5 % wider on every side."""
-    xe, ye = _edges(g[x]), _edges(g[y])
+    xe, ye = _edges(g, x), _edges(g, y)
     Z = _pivot(g, x, y, g["admissible"].astype(float))
     rows, cols = np.nonzero(Z > 0)
     if not len(rows):
@@ -560,41 +618,57 @@ def _share(x) -> str:
 
 
 def _limits(values):
+    """The colour scale of ``values``: their range, one unit either side of a single value
+    (whose scale would otherwise be drawn over an arbitrary span); (None, None) when none is finite."""
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
-    return (float(v.min()), float(v.max())) if len(v) else (None, None)
+    if not len(v):
+        return None, None
+    lo, hi = float(v.min()), float(v.max())
+    return (lo - 0.5, hi + 0.5) if lo == hi else (lo, hi)
+
+
+def _coloured(g, value):
+    """The values a ``value`` map colours its cells by (NaN: a cell drawn otherwise)."""
+    if value == "cycles":
+        return np.where(g["converged"], g["n_cycles"], np.nan)
+    err = np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12))
+    return np.where(g["admissible"].to_numpy(bool), err, np.nan)
 
 
 def _draw_cells(ax, g, x, y, value, pl, q2d, lims):
     """The cells of one panel (or of its inset), colour by ``value``; the mesh with a colour
     scale (or None) and the legend handles of what was drawn."""
-    adm = g["admissible"].to_numpy(bool)
     ax.set_facecolor(GREY)
+    angles = () if pl else (x, y)  # the initial-angle maps: both axes are angles
     handles, im = [], None
     if value == "cycles":
-        im = _mesh(
-            ax, g, x, y, np.where(g["converged"], g["n_cycles"], np.nan), cmap="viridis", vmin=lims[0], vmax=lims[1]
-        )
-        _solid(ax, g, x, y, g["outcome"].eq("failed"), FAILED)
-        _solid(ax, g, x, y, g["outcome"].eq("still_steering"), STEERING)
+        im = _mesh(ax, g, x, y, _coloured(g, value), angles, cmap="viridis", vmin=lims[0], vmax=lims[1])
+        meshes = [
+            im,
+            _solid(ax, g, x, y, g["outcome"].eq("failed"), FAILED, angles),
+            _solid(ax, g, x, y, g["outcome"].eq("still_steering"), STEERING, angles),
+        ]
         handles += [
             Patch(color=FAILED, label="failed"),
             Patch(color=STEERING, label=f"still steering at {g['t_final'].iloc[0]:g} s"),
         ]
     elif value == "log10_error":
-        err = np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12))
-        im = _mesh(ax, g, x, y, np.where(adm, err, np.nan), cmap="magma_r", vmin=lims[0], vmax=lims[1])
+        im = _mesh(ax, g, x, y, _coloured(g, value), angles, cmap="magma_r", vmin=lims[0], vmax=lims[1])
+        meshes = [im]
     else:
         names = list(OUTCOME_COLORS)
         cat = outcome_category(g)
         code = cat.map({s: k for k, s in enumerate(names)}).to_numpy(float)
-        _mesh(ax, g, x, y, code, cmap=ListedColormap(list(OUTCOME_COLORS.values())), vmin=-0.5, vmax=len(names) - 0.5)
+        cmap = ListedColormap(list(OUTCOME_COLORS.values()))
+        meshes = [_mesh(ax, g, x, y, code, angles, cmap=cmap, vmin=-0.5, vmax=len(names) - 0.5)]
         counts = cat.value_counts()
         handles += [Patch(color=c, label=f"{s} ({int(counts.get(s, 0))})") for s, c in OUTCOME_COLORS.items()]
     if pl:
-        xe, ye = _edges(g[x]), _edges(g[y])
-        Q, V = np.meshgrid(np.linspace(xe[0], xe[-1], 2000), np.linspace(ye[0], ye[-1], 400))
-        ax.contour(Q, V, s_b_mask(Q, V, q2d).astype(float), levels=[0.5], colors="k", linewidths=1.3)
+        (Q, V, M), region = _s_b_region(_edges(g, x), _edges(g, y), q2d)
+        ax.contour(Q, V, M, levels=[0.5], colors="k", linewidths=1.3)
+        for m in meshes if region is not None else ():  # a cell centred in S_b stops at its outline
+            m.set_clip_path(region, ax.transData)
         for e in (-np.pi, -np.pi / 2, 0.0, np.pi / 2, np.pi):
             ax.axvline(e, color="0.3", lw=0.8, ls=":")
         ax.axvline(q2d, color="tab:blue", lw=1.6, ls="--")
@@ -622,14 +696,16 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
     still steering at the horizon orange), ``"log10_error"`` (log10 final PL error of the
     admissible cells) or ``"status"`` (the outcome of the criterion, :func:`outcome_category`:
     converged green, failed red, still steering orange, diverged purple). Non-admissible cells are grey, the
-    S_b region (eq. 45) is outlined in black, q2d dashed blue, the quadrant edges 0, +-pi/2,
-    +-pi dotted; admissible cells whose first cycle has fewer than 20 steps (unresolved) carry a
-    black dot, on every map. ``zoom`` limits the axes to the admissible cells; without it, a
-    (q2^0, v0) panel whose admissible cells are under :data:`INSET_BELOW` of the plane (AAP1:
-    2 %, a thin strip) shows them enlarged in an inset over the non-admissible half of the plane,
-    on the same colour scale. A frame of :func:`initial_angle_map` is drawn over its two
-    angle axes (grey: never switched to stage 2). Titles are wrapped to the figure's width;
-    a fraction with no cell to count is "n/a". Returns the Figure.
+    S_b region (eq. 45) is outlined in black and its cells stop at the outline, q2d dashed blue,
+    the quadrant edges 0, +-pi/2, +-pi dotted; admissible cells whose first cycle has fewer than
+    20 steps (unresolved) carry a black dot, on every map. Every panel shares one colour scale
+    (a single value: one unit either side). ``zoom`` limits the axes to the admissible cells;
+    without it, a (q2^0, v0) panel whose admissible cells are under :data:`INSET_BELOW` of the
+    plane (AAP1: 2 %, a thin strip) shows them enlarged in an inset over the non-admissible half
+    of the plane. A frame of :func:`initial_angle_map` is drawn over its two angle axes, each
+    [-pi, pi] when its grid covers the circle (grey: never switched to stage 2). A cell is its
+    grid's width (``step_<column>``) even alone. Titles are wrapped to the figure's width; a
+    fraction with no cell to count is "n/a". Returns the Figure.
     """
     if value not in ("cycles", "log10_error", "status"):
         raise ValueError(f"'value' must be cycles, log10_error or status, got {value!r}")
@@ -643,45 +719,38 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
     ncol = min(len(groups), 2)
     nrow = -(-len(groups) // ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(6.4 * ncol, 4.6 * nrow), squeeze=False, layout="constrained")
+    lims = _limits(_coloured(df, value)) if value != "status" else (None, None)  # one scale for every panel
     for ax, ((e1, e2), g) in zip(axes.flat, groups):
         adm = g["admissible"].to_numpy(bool)
-        if value == "cycles":
-            lims = _limits(np.where(g["converged"], g["n_cycles"], np.nan))
-        elif value == "log10_error":
-            lims = _limits(np.where(adm, np.log10(np.maximum(g["final_pl_error"].to_numpy(float), 1e-12)), np.nan))
-        else:
-            lims = (None, None)
         im, drawn = _draw_cells(ax, g, x, y, value, pl, q2d, lims)
         handles = [Patch(color=GREY, label="not admissible (S_b false)" if pl else "never switched")] + drawn
-        if im is not None:
-            if lims[0] is None:  # nothing to colour: no scale to show
-                what = "converged cell" if value == "cycles" else "admissible cell"
-                handles.append(Patch(facecolor="none", edgecolor="none", label=f"(no {what}: no colour scale)"))
-            else:
-                label = (
-                    "steering cycles to convergence" if value == "cycles" else "log10 |PL error| at the horizon [rad]"
-                )
-                fig.colorbar(im, ax=ax, label=label)
+        if im is not None and not np.isfinite(_coloured(g, value)).any():  # nothing to colour here
+            what = "converged cell" if value == "cycles" else "admissible cell"
+            handles.append(Patch(facecolor="none", edgecolor="none", label=f"(no {what}: no colour scale)"))
         for axis in (ax.xaxis, ax.yaxis):  # tick counts fixed, not by the axes' size: a stable layout
             axis.set_major_locator(MaxNLocator(nbins=7, steps=[1, 2, 2.5, 5, 10]))
         if pl:
             ax.set_xlabel("PL angle at the switch q2^0 [rad]")
             ax.set_ylabel("PL velocity at the switch v0 [rad/s]")
-            ye = _edges(g[y])
+            ye = _edges(g, y)
             xl, yl = _zoom_box(g, x, y) if zoom else ((-np.pi, np.pi), (ye[0], ye[-1]))
             ax.set_xlim(*xl)
             ax.set_ylim(*yl)
             if not zoom and adm.any() and adm.mean() < INSET_BELOW:
                 zx, zy = _zoom_box(g, x, y)
                 left = 0.5 * (zx[0] + zx[1]) > 0  # S_b lies in one quadrant: the other half is grey
-                ins = ax.inset_axes([0.03 if left else 0.52, 0.07, 0.45, 0.86])
+                ins = ax.inset_axes([0.11 if left else 0.55, 0.09, 0.42, 0.84])  # its tick labels clear the axis
                 _draw_cells(ins, g, x, y, value, pl, q2d, lims)
                 ins.set_xlim(*zx)
                 ins.set_ylim(*zy)
-                ins.tick_params(labelsize=6, pad=1)
-                ins.set_title(f"S_b ({_share(adm.mean())} of the plane) enlarged", fontsize=7, pad=2)
+                for axis in (ins.xaxis, ins.yaxis):
+                    axis.set_major_locator(MaxNLocator(nbins=4, steps=[1, 2, 2.5, 5, 10]))
+                ins.tick_params(labelsize=8, pad=2)
+                ins.set_title(f"S_b ({_share(adm.mean())} of the plane) enlarged", fontsize=8, pad=3)
                 ax.indicate_inset_zoom(ins, edgecolor="k", alpha=0.8)
         else:
+            ax.set_xlim(*_angle_limits(_edges(g, x)))
+            ax.set_ylim(*_angle_limits(_edges(g, y)))
             p = str(g["preset"].iloc[0]) if "preset" in g else ""
             if p in PAPER:  # the paper's printed initial angles (signs lost in the source)
                 q0p = PAPER[p]["q0"]
@@ -703,6 +772,10 @@ def plot_roa(df: pd.DataFrame, q2d=None, value="cycles", zoom=False, title=None)
         ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, frameon=False)
     for ax in axes.flat[len(groups) :]:
         ax.set_visible(False)
+    if value != "status" and lims[0] is not None:
+        label = "steering cycles to convergence" if value == "cycles" else "log10 |PL error| at the horizon [rad]"
+        ticks = MaxNLocator(integer=True, min_n_ticks=1) if value == "cycles" else None  # whole cycles
+        fig.colorbar(im, ax=list(axes.flat[: len(groups)]), label=label, shrink=0.9, ticks=ticks)
     if title is None:
         p = df["preset"].iloc[0] if "preset" in df else ""
         title = (
@@ -720,7 +793,7 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
     cells (:func:`one_cycle_map`), one row per (eta pair, period correction).
 
     Symmetric-log colour scale (linear within +-0.01); cells whose first cycle has fewer than
-    20 steps carry a black dot. Returns the Figure.
+    20 steps carry a black dot; S_b (eq. 45) is outlined and each map spans it. Returns the Figure.
     """
     groups = list(df.groupby(["eta1", "eta2", "period_correction"], sort=False))
     fig, axes = plt.subplots(len(groups), 2, figsize=(11, 3.7 * len(groups)), squeeze=False)
@@ -735,6 +808,15 @@ def plot_one_cycle(df: pd.DataFrame, title=None):
             norm = SymLogNorm(linthresh=0.01, vmin=-lims[col], vmax=lims[col])
             im = _mesh(ax, g, "q20", "v0", g[col], cmap="RdBu_r", norm=norm)
             fig.colorbar(im, ax=ax, label=lab)
+            ye = _edges(g, "v0")
+            (Q, V, M), region = _s_b_region(np.array([-np.pi, np.pi]), ye, q2d)
+            ax.contour(Q, V, M, levels=[0.5], colors="k", linewidths=1.0)
+            if region is not None:  # the cells stop at S_b's outline; the axis spans S_b, not just the cells
+                im.set_clip_path(region, ax.transData)
+                box = region.get_extents()
+                pad = 0.04 * box.width
+                ax.set_xlim(box.x0 - pad, box.x1 + pad)
+            ax.set_ylim(ye[0], ye[-1])
             ax.axvline(q2d, color="tab:blue", lw=1.4, ls="--")
             _unresolved_dots(ax, g.assign(admissible=True), "q20", "v0", [])
             ax.set_xlabel("q2^0 [rad]")

@@ -294,3 +294,117 @@ def test_cli_flags_are_checked_before_computing(tmp_path, capsys, monkeypatch, a
     ), err
     assert "<dict>" not in err[0] and "run." not in err[0]
     assert not out.exists()  # nothing written either
+
+
+# ----------------------------------------------------------------------------- small maps (issue 27), no rollout
+
+
+def _pvp_frame(q_grid, v_grid, q2d, cycles):
+    """A PVP map frame as :func:`roa.roa_map` returns it, without a rollout: every S_b cell
+    converged after ``cycles[k]`` cycles for the k-th eta pair."""
+    etas = [(0.5, 0.5), (0.7, 0.7)][: len(cycles)]
+    df = roa._grid_cells(q_grid, v_grid, etas, "q20", "v0")
+    adm = roa.s_b_mask(df["q20"], df["v0"], q2d)
+    n = np.select([df["eta1"] == e[0] for e in etas], cycles)
+    return df.assign(
+        q2d=q2d,
+        admissible=adm,
+        converged=adm,
+        n_cycles=np.where(adm, n, np.nan),
+        outcome=np.where(adm, "converged", roa.NOT_ADMISSIBLE),
+        status=np.where(adm, "converged", roa.NOT_ADMISSIBLE),
+        final_pl_error=np.where(adm, 1e-5, np.nan),
+        resolved=True,
+        preset="AAP1",
+        dt=0.01,
+        t_final=40.0,
+        n_cycles_max=60,
+    )
+
+
+def _meshes(ax):
+    return [c for c in ax.collections if isinstance(c, plt.matplotlib.collections.QuadMesh)]
+
+
+def test_a_map_whose_cells_all_took_17_cycles_has_a_colour_scale_around_17():
+    """Every converged cell took 17 cycles: the scale is 16.5-17.5 with one tick, 17 (it spanned 15.3-18.7)."""
+    fig = roa.plot_roa(_pvp_frame(Q_GRID, V_GRID, 0.9, [17]), zoom=True)
+    cb = _meshes(fig.axes[0])[0].colorbar
+    assert (cb.vmin, cb.vmax) == (16.5, 17.5)
+    fig.canvas.draw()
+    lo, hi = cb.ax.get_ylim()
+    assert [t.get_text() for t, v in zip(cb.ax.get_yticklabels(), cb.ax.get_yticks()) if lo <= v <= hi] == ["17"]
+
+
+def test_panels_of_one_map_share_one_colour_scale():
+    fig = roa.plot_roa(_pvp_frame(Q_GRID, V_GRID, 0.9, [12, 40]))
+    panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>" and _meshes(ax)][:2]
+    norms = {(m.norm.vmin, m.norm.vmax) for ax in panels for m in _meshes(ax)[:1]}
+    assert norms == {(12.0, 40.0)}
+    assert sum(ax.get_label() == "<colorbar>" for ax in fig.axes) == 1
+
+
+@pytest.mark.parametrize("q2d", [0.9, -1.8458])
+def test_cells_stop_at_the_s_b_outline(q2d):
+    """A cell centred in S_b but reaching past pi/2 is cut at S_b's outline, on the map and in
+    its inset (it spilled past the outline)."""
+    q = roa.pl_angle_grid(24) + 0.2  # cells 0.26 rad wide: the one nearest the edge reaches past it
+    df = _pvp_frame(q, V_GRID, q2d, [17])
+    edge = np.pi / 2 if q2d > 0 else -np.pi / 2
+    lo, hi = sorted((q2d, edge))
+    inside = q[roa.s_b_mask(q, -0.1, q2d)]
+    assert ((inside - (q[1] - q[0]) / 2 < lo) | (inside + (q[1] - q[0]) / 2 > hi)).any()  # one cell crosses a side
+    for zoom in (True, False):
+        fig = roa.plot_roa(df, zoom=zoom)
+        axes = [fig.axes[0], *fig.axes[0].child_axes]
+        for ax in axes:
+            fig.canvas.draw()
+            box = ax.transData.inverted().transform(
+                _meshes(ax)[0].get_clip_path().get_fully_transformed_path().get_extents()
+            )
+            (x0, y0), (x1, y1) = box
+            assert lo - 1e-6 <= x0 and x1 <= hi + 1e-6 and y1 <= 1e-6, (zoom, box)
+
+
+def test_a_one_column_one_cycle_map_is_one_cell_wide():
+    """A grid with one S_b column: its cells are one grid step wide and the axis spans S_b
+    (the cells filled the whole axis, 1 rad wide)."""
+    q2d = -1.8458
+    q = roa.pl_angle_grid(361)
+    col = q[(q > q2d) & (q < -np.pi / 2)][3]
+    df = roa._grid_cells(q, V_GRID, [(0.5, 0.5)], "q20", "v0")
+    df = df[(df["q20"] == col) & roa.s_b_mask(df["q20"], df["v0"], q2d)]
+    df = df.assign(period_correction=0.0, misfit_q=0.05, misfit_v=-0.02, resolved=True, q2d=q2d, preset="AAP1")
+    fig = roa.plot_one_cycle(df.assign(dt=0.005))
+    ax = fig.axes[0]
+    x = _meshes(ax)[0].get_coordinates()[..., 0]
+    np.testing.assert_allclose(x.max() - x.min(), q[1] - q[0])
+    lo, hi = ax.get_xlim()
+    assert lo < q2d + 0.01 and hi > -np.pi / 2 - 0.01  # the whole of S_b
+
+
+def test_initial_angle_map_axes_stay_within_pi():
+    """Angles over (-pi, pi]: each axis is [-pi, pi], the cell across pi drawn on both sides
+    (the axis ran past pi)."""
+    a = roa.pl_angle_grid(6)
+    df = roa._grid_cells(a, a, [(0.5, 0.5)], "q0_2", "q0_3")
+    ok = df["q0_2"] > 0
+    df = df.assign(
+        admissible=True,
+        converged=ok,
+        n_cycles=np.where(ok, 20.0, np.nan),
+        outcome=np.where(ok, "converged", "failed"),
+        status=np.where(ok, "converged", "steering_failed"),
+        resolved=True,
+        final_pl_error=1e-4,
+        q2d=-1.8458,
+        preset="AAP1",
+        dt=0.01,
+        t_final=40.0,
+        n_cycles_max=60,
+    )
+    for value in ("status", "cycles"):
+        ax = roa.plot_roa(df, value=value).axes[0]
+        assert ax.get_xlim() == (-PI, PI) and ax.get_ylim() == (-PI, PI)
+        xy = _meshes(ax)[0].get_coordinates()
+        assert xy[..., 0].min() <= -PI and xy[..., 0].max() >= PI and xy[..., 1].min() <= -PI
