@@ -546,8 +546,9 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         "",
         "The thin lines are each iteration's objective on its training minibatch (ES, CMA-ES: the mean over "
         "the candidates, i.e. the smoothed objective around the mean; random search: its best candidate); "
-        "the dots are the validation checks, which choose each method's output (marked on the parameter panels; "
-        "the dotted line is the start).",
+        "the dots are the validation checks; the lowest one is each method's output, ringed at its iteration "
+        "and marked on the parameter panels (the dotted line is the start). The objective axis is logarithmic "
+        "when random search's minibatch best runs far above the others.",
         "",
         "### Where the defaults sit: held-out success over 2-D slices",
         "",

@@ -190,9 +190,9 @@ def roa_map(
     in all), ``held`` (status converged, without the cycle budget), ``reached`` (the box
     entered at some step, ``t_first_entry`` finite), ``outcome`` (converged / failed /
     still_steering at the horizon / not_admissible), ``steps_per_cycle`` and
-    ``resolved`` (first period >= 20 steps), ``step_q20``, ``step_v0`` (the grids' spacings), ``n_cycles_pred`` (cycles the nilpotent model
-    needs: error and velocity shrink by eta1, eta2 per cycle), ``rel_pos`` (0 at the
-    quadrant edge +-pi/2 the PL enters from, 1 at q2d).
+    ``resolved`` (first period >= 20 steps), ``step_q20``, ``step_v0`` (the grids' spacings),
+    ``n_cycles_pred`` (cycles the nilpotent model needs: error and velocity shrink by eta1,
+    eta2 per cycle), ``rel_pos`` (0 at the quadrant edge +-pi/2 the PL enters from, 1 at q2d).
     """
     if cells not in ("admissible", "all"):
         raise ValueError(f"'cells' must be 'admissible' or 'all', got {cells!r}")
