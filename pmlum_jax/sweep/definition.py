@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 import tomllib
 
+from ..draws import MAX_STD
 from ..errors import UserError
 from ..model import PRESETS, Arm
 from ..params import CONTROL, PROFILES, SCALARS, check_profile
@@ -467,11 +468,21 @@ def _check_axis(name, spec, fail) -> dict:
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())
         ):
             fail(f"{key}.normal", f"must be a table of numbers mean, std and optional low, high, got {v!r}")
+        for k in ("mean", "std"):
+            if not np.isfinite(v[k]):
+                fail(f"{key}.normal.{k}", f"must be finite, got {v[k]}")
         if v["std"] <= 0:
             fail(f"{key}.normal.std", f"must be > 0, got {v['std']}")
         lo, hi = float(v.get("low", -np.inf)), float(v.get("high", np.inf))
         if lo >= hi:
             fail(f"{key}.normal", f"needs low < high, got low={lo} high={hi}")
+        far = max((lo - v["mean"]) / v["std"], (v["mean"] - hi) / v["std"])  # the nearer bound, in std
+        if far > MAX_STD:
+            fail(
+                f"{key}.normal",
+                f"has [low, high] = [{lo:g}, {hi:g}] {far:.3g} std from the mean {v['mean']:g}: it holds almost "
+                f"none of the normal's mass; accepted: a bound within {MAX_STD:g} std of the mean",
+            )
         out = {"kind": "normal", "mean": float(v["mean"]), "std": float(v["std"]), "low": lo, "high": hi}
     if "zip" in spec:
         if out["kind"] != "grid":

@@ -1,0 +1,66 @@
+"""What a new user trips over (issue 27, section 3): each case as the user met it, with the
+exit code and the one line it must now give, or the values it must now draw."""
+
+import numpy as np
+import pytest
+from scipy.stats import kstest, truncnorm
+
+from pmlum_jax.cli import main
+
+
+def first_err(capsys):
+    err = capsys.readouterr().err
+    return err.splitlines()[0] if err else ""
+
+
+def sweep_file(tmp_path, body="", run="dt = 0.01\nt_final = 0.5\nsamples = 4\n", name="s"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f'name = "{name}"\npreset = "AAP1"\ncase = "A"\n[run]\n{run}{body}')
+    return path
+
+
+# ----------------------------------------------------------------------------- normal axes
+
+
+@pytest.mark.parametrize(
+    "mean, std, low, high",
+    [
+        (5.0, 0.01, 0.0, 1.0),  # all the mass at high, 400 std from the mean: drew low
+        (-3.0, 0.2, 0.0, 1.0),  # all the mass at low, 15 std from the mean: drew high
+        (1.5, 0.2, 0.0, 1.0),  # one side, 2.5 std
+        (0.0, 0.02, -0.05, 0.05),  # the shipped Monte Carlo files' model error: the mean inside
+        (0.7, 0.1, 0.75, np.inf),  # one bound
+    ],
+)
+def test_a_normal_axis_draws_its_truncated_normal_in_either_tail(mean, std, low, high):
+    from pmlum_jax.sweep import load_definition
+
+    spec = {"mean": mean, "std": std, "low": low} | ({"high": high} if np.isfinite(high) else {})
+    d = load_definition(
+        {"preset": "AAP1", "run": {"dt": 0.01, "t_final": 1.0, "samples": 2000}, "axes": {"q0_3": {"normal": spec}}}
+    )
+    x = d.rows["q0_3"].to_numpy()
+    ref = truncnorm((low - mean) / std, (high - mean) / std, loc=mean, scale=std)
+    assert ((x >= low) & (x <= high)).all()
+    assert kstest(x, ref.cdf).pvalue > 1e-3
+    np.testing.assert_allclose(np.quantile(x, [0.1, 0.5, 0.9]), ref.ppf([0.1, 0.5, 0.9]), atol=3 * ref.std() / 10)
+
+
+def test_the_mean_inside_its_bounds_draws_the_same_bits_as_before():
+    """The shipped Monte Carlo files' rows (a normal axis around its mean) are unchanged."""
+    import jax
+
+    from pmlum_jax.draws import row_draws
+
+    key = jax.random.PRNGKey(0)
+    x = row_draws(key, np.arange(64), [("normal", -0.05, 0.05, 0.0, 0.02)])[:, 0]
+    k = [jax.random.fold_in(jax.random.fold_in(key, r), 0) for r in range(64)]
+    old = [0.02 * float(jax.random.truncated_normal(kk, -2.5, 2.5)) for kk in k]
+    np.testing.assert_array_equal(x, old)
+
+
+def test_a_normal_axis_with_no_mass_in_its_bounds_is_refused(tmp_path, capsys):
+    f = sweep_file(tmp_path, "[axes.q0_3]\nnormal = { mean = 5.0, std = 1e-9, low = 0, high = 1 }\n")
+    assert main(["sweep", str(f), "--dry-run"]) == 2
+    line = first_err(capsys)
+    assert line.startswith("pmlum: error: ") and "'axes.q0_3.normal'" in line and "std from the mean" in line
