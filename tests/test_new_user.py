@@ -1,11 +1,16 @@
 """What a new user trips over (issue 27, section 3): each case as the user met it, with the
 exit code and the one line it must now give, or the values it must now draw."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.stats import kstest, truncnorm
 
 from pmlum_jax.cli import main
+from pmlum_jax.sweep.definition import PARAM_KEYS
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def first_err(capsys):
@@ -64,3 +69,51 @@ def test_a_normal_axis_with_no_mass_in_its_bounds_is_refused(tmp_path, capsys):
     assert main(["sweep", str(f), "--dry-run"]) == 2
     line = first_err(capsys)
     assert line.startswith("pmlum: error: ") and "'axes.q0_3.normal'" in line and "std from the mean" in line
+
+
+# ----------------------------------------------------------------------------- a flag and --params
+
+
+def _file_and_flag(key):
+    """A value of ``key`` for a --params file, and a flag setting it to another value: (file
+    value, argv, the resolved value the flag gives)."""
+    from pmlum_jax.params import BY_NAME
+
+    if key == "profile":
+        return "robust", ["--profile", "paper"], "paper"
+    p = BY_NAME[key]
+    if p.kind == "switch":
+        return True, [f"--no-{p.flag[2:]}"], False
+    if p.kind == "gains":
+        return 2.0, [p.flag, "3"], [3.0, 3.0]
+    low, high = (0.3, 0.6) if p.hi is not None else (0.02, 0.03)
+    return low, [p.flag, str(high)], high
+
+
+def _toml(v):
+    return f'"{v}"' if isinstance(v, str) else str(v).lower()
+
+
+@pytest.mark.parametrize("key", PARAM_KEYS)
+def test_a_flag_wins_over_the_params_file_for_every_key_it_can_hold(key, tmp_path):
+    from pmlum_jax.cli import build_parser
+    from pmlum_jax.cli.simulate import _resolved_settings, case_from_args
+
+    file_value, argv, want = _file_and_flag(key)
+    params = tmp_path / "p.toml"
+    params.write_text(f"[base]\n{key} = {_toml(file_value)}\n")
+    a = build_parser().parse_args(["simulate", "--params", str(params), *argv])
+    scn, meta = case_from_args(a)
+    got = _resolved_settings(a, scn, meta, 1)[key]
+    assert np.asarray(got).tolist() == want
+
+
+def test_the_tuned_file_with_a_profile_flag_runs(tmp_path, capsys):
+    """The issue's command: a TypeError (make_scenario got 'profile' twice)."""
+    out = tmp_path / "run"
+    argv = ["simulate", "--profile", "robust", "--params", str(ROOT / "docs/tuning/paper_AAP1.toml"), "--t-final", "1"]
+    assert main([*argv, "--dt", "0.01", "--out", str(out)]) == 0
+    import json
+
+    s = json.loads((out / "summary.json").read_text())["settings"]
+    assert s["profile"] == "robust" and s["eta1"] == 0.6603  # the file's value, the flag's profile

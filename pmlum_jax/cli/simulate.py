@@ -11,6 +11,10 @@ from ..sweep import read_params
 from .options import add_control_options, control_from_args, floats, horizon_steps
 
 PAPER_SKIP = ("P", "D")  # each paper case has its own gains
+PARAMS_RULE = (
+    "an option that both a flag and the file set takes the flag's value, --profile included; "
+    "one that neither sets takes the profile's (paper by default)"
+)
 
 
 def add_case_options(p: argparse.ArgumentParser):
@@ -35,15 +39,15 @@ def add_case_options(p: argparse.ArgumentParser):
     p.add_argument("--float32", action="store_true", help="single precision (default float64)")
     p.add_argument(
         "--params",
-        help="TOML file with a [base] table of controller parameters "
-        "(e.g. the output of 'pmlum tune'); flags given on the command line win",
+        help=f"TOML file with a [base] table of controller options (e.g. pmlum tune's tuned.toml); {PARAMS_RULE}",
     )
 
 
 def case_from_args(a) -> tuple:
     """(scenario, meta) of a paper case with the command-line overrides applied.
 
-    Precedence of a controller parameter: its flag, then ``--params``, then the profile.
+    Each controller option, ``profile`` included, comes from its flag if given, else from the
+    ``--params`` file, else from the profile (:data:`PARAMS_RULE`).
     """
     import jax.numpy as jnp
 
@@ -52,8 +56,9 @@ def case_from_args(a) -> tuple:
     from ..model import endpoint
     from ..simulation import make_scenario
 
-    ctrl = dict(read_params(a.params), **control_from_args(a)) if a.params else control_from_args(a)
-    profile = ctrl.pop("profile", None) if a.profile is None else a.profile
+    ctrl = dict(read_params(a.params) if a.params else {}, **control_from_args(a))  # a flag wins
+    profile = a.profile or ctrl.pop("profile", None) or "paper"
+    ctrl.pop("profile", None)
     c = paper_case(a.preset, a.case, q0_signs=a.q0_signs, vel_sign=a.vel_sign, dist_joints=_dist_joints(a.dist_joints))
     meta = c.pop("meta")
     n = len(c["q0"])
@@ -69,7 +74,7 @@ def case_from_args(a) -> tuple:
         c["dist"] = disturbance_vector(n, a.dist, _dist_joints(a.dist_joints))
     arm = c.pop("arm")
     ctrl = {"P": c.pop("P"), "D": c.pop("D"), **ctrl}
-    meta["profile"] = profile or "paper"
+    meta["profile"] = profile
     scn = make_scenario(
         arm,
         c.pop("q0"),
