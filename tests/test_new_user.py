@@ -117,3 +117,16 @@ def test_the_tuned_file_with_a_profile_flag_runs(tmp_path, capsys):
 
     s = json.loads((out / "summary.json").read_text())["settings"]
     assert s["profile"] == "robust" and s["eta1"] == 0.6603  # the file's value, the flag's profile
+
+
+# ----------------------------------------------------------------------------- roa's eta
+
+
+@pytest.mark.parametrize("argv, eta", [(["--profile", "robust"], 0.7), ([], 0.5), (["--eta", "0.6", "0.6"], 0.6)])
+def test_roa_takes_eta_from_the_profile_unless_given(argv, eta, tmp_path, capsys):
+    import pandas as pd
+
+    small = ["--nq", "5", "--nv", "3", "--t-final", "5", "--dt", "0.01", "--no-progress"]
+    assert main(["roa", *argv, *small, "--out", str(tmp_path / "roa")]) == 0
+    df = pd.read_csv(tmp_path / "roa" / "roa.csv")
+    assert set(df["eta1"]) == {eta} and set(df["eta2"]) == {eta}

@@ -11,6 +11,7 @@ import pandas as pd
 
 from ..cases import PAPER
 from ..io import new_out_dir
+from ..params import BY_NAME
 from ..roa import (
     MIN_STEPS_PER_CYCLE,
     N_CYCLES_MAX,
@@ -40,7 +41,8 @@ def register(sub):
         type=float,
         action="append",
         metavar=("ETA1", "ETA2"),
-        help="convergence coefficients; repeat for several panels (default 0.5 0.5)",
+        help="convergence coefficients; repeat for several panels (default: the profile's, 0.5 0.5 for paper, "
+        "0.7 0.7 for robust)",
     )
     p.add_argument(
         "--nq",
@@ -157,7 +159,7 @@ def _check_args(a) -> float:
     import math
 
     from ..errors import UserError
-    from ..params import BY_NAME, check_values
+    from ..params import check_values
 
     if a.preset.upper() not in PAPER:
         raise UserError(f"unknown preset '{a.preset}'; accepted: {', '.join(PAPER)}")
@@ -198,7 +200,8 @@ def _check_args(a) -> float:
 
 def cmd_roa(a):
     t_final = _check_args(a)
-    etas = [tuple(e) for e in (a.eta or [[0.5, 0.5]])]
+    profile = a.profile or "paper"
+    etas = [tuple(e) for e in a.eta] if a.eta else [(BY_NAME["eta1"].value(profile), BY_NAME["eta2"].value(profile))]
     options = control_from_args(a, skip=_SKIP) | ({"profile": a.profile} if a.profile else {})
     out = _prepare_out(a, Path(a.out) if a.out else new_out_dir(f"roa-{a.preset.upper()}"))
     progress = not a.no_progress
