@@ -445,7 +445,8 @@ def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10, incomplet
     """Write the robustness report of a sweep into ``out_dir`` (created if needed).
 
     Files: ``success_by_<axis>.csv`` per axis, ``status_counts.csv``, ``success_by_axis.png``,
-    ``ecdfs.png``, ``status.png`` and ``report.md``. ``incomplete``: the line of
+    ``ecdfs.png``, ``status.png`` and ``report.md``; the ``success_by_<axis>.csv`` of an earlier
+    report there whose axis this one has not are removed (no other file). ``incomplete``: the line of
     :func:`completeness` for an unfinished sweep (top of report.md and the figure titles).
     **Returns** ``{file name: Path}``.
     """
@@ -474,4 +475,7 @@ def robustness_report(df: pd.DataFrame, axes, out_dir, bins: int = 10, incomplet
         plt.close(fig)
     md = report_markdown(df, axes, bins, images=[(t, name) for t, name, _ in figures], incomplete=incomplete)
     put("report.md").write_text(md)
+    for f in out.glob("success_by_*.csv"):  # an earlier report's axes (e.g. before sweep --overwrite)
+        if f.name not in paths:
+            f.unlink()
     return paths

@@ -130,3 +130,21 @@ def test_roa_takes_eta_from_the_profile_unless_given(argv, eta, tmp_path, capsys
     assert main(["roa", *argv, *small, "--out", str(tmp_path / "roa")]) == 0
     df = pd.read_csv(tmp_path / "roa" / "roa.csv")
     assert set(df["eta1"]) == {eta} and set(df["eta2"]) == {eta}
+
+
+# ----------------------------------------------------------------------------- report folders
+
+
+def test_a_report_holds_only_its_own_files_after_the_sweep_changed(tmp_path):
+    """As after ``sweep --overwrite`` with other axes: the old axes' tables go, a user's file stays."""
+    from pmlum_jax.report import robustness_report
+    from pmlum_jax.sweep import run_sweep
+
+    axes = {"q0_3": {"uniform": [0.5, 1.1]}, "dist": {"values": [0.0, 1e-4]}}
+    df = run_sweep({"preset": "AAP1", "run": {"dt": 0.01, "t_final": 0.5, "samples": 2}, "axes": axes}, progress=False)
+    report = tmp_path / "report"
+    robustness_report(df, ["q0_3", "dist"], report)
+    (report / "notes.txt").write_text("mine")
+    paths = robustness_report(df, ["dist"], report)
+    assert sorted(p.name for p in report.iterdir()) == sorted([*paths, "notes.txt"])
+    assert "success_by_q0_3.csv" not in paths and "success_by_dist.csv" in paths
