@@ -40,6 +40,25 @@ def folder_lock(out: Path, name: str, what: str):
         lock.release()
 
 
+def lock_held(path: Path) -> bool | None:
+    """Whether a process holds the lock file ``path`` of :func:`folder_lock` now: ``False``
+    when no such file or nobody holds it (a run killed with SIGKILL holds nothing), ``None``
+    when this process cannot tell (it cannot open the file)."""
+    from filelock import FileLock, Timeout
+
+    if not Path(path).is_file():
+        return False
+    lock = FileLock(str(path), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        return True
+    except OSError:
+        return None
+    lock.release()
+    return False
+
+
 def json_safe(obj):
     """``obj`` as plain JSON values: arrays and NumPy scalars to lists and numbers, tuples to
     lists, paths to strings, and NaN / +-inf to ``None`` (JSON has no such numbers)."""

@@ -831,10 +831,19 @@ def tune(
     with contextlib.nullcontext() if out is None else folder_lock(out, LOCK_NAME, "tuning run"):
         if out is not None:
             stamp = out / "run.json"
-            if stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") != fp:
+            if stamp.exists() and _stamp_fingerprint(stamp) != fp:
                 raise UserError(f"{out} holds another tuning run (other file or settings); use another --out")
             stamp.write_text(json.dumps(dict(fingerprint=fp, command=command, **key), indent=2, default=str) + "\n")
         return _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, progress, command)
+
+
+def _stamp_fingerprint(stamp: Path) -> str | None:
+    """The fingerprint a folder's ``run.json`` records; a one-line :class:`UserError` naming it
+    when it is not JSON."""
+    try:
+        return dict(json.loads(stamp.read_text())).get("fingerprint")
+    except (ValueError, TypeError) as e:
+        raise UserError(f"{stamp} is not valid JSON ({e}); use another --out") from None
 
 
 def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, progress, command) -> dict:

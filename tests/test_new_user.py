@@ -1,6 +1,7 @@
 """What a new user trips over (issue 27, section 3): each case as the user met it, with the
 exit code and the one line it must now give, or the values it must now draw."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -148,3 +149,95 @@ def test_a_report_holds_only_its_own_files_after_the_sweep_changed(tmp_path):
     paths = robustness_report(df, ["dist"], report)
     assert sorted(p.name for p in report.iterdir()) == sorted([*paths, "notes.txt"])
     assert "success_by_q0_3.csv" not in paths and "success_by_dist.csv" in paths
+
+
+# ----------------------------------------------------------------------------- misleading messages
+
+
+def test_the_sweep_summary_prints_counts_as_integers():
+    import pandas as pd
+
+    from pmlum_jax.cli.sweep import summary_markdown
+
+    n = 20_000
+    status = np.where(np.arange(n) < 11_730, "not_switched", "converged")
+    ones = np.ones(n)
+    df = pd.DataFrame(dict(status=status, t_converged=50 * ones, t1=ones, final_endpoint_error=ones, max_abs_tau=ones))
+    text = summary_markdown(df)
+    for quantity, value in (("rows", "20000"), ("status not_switched", "11730"), ("success rate", "0.4135")):
+        assert re.search(rf"^\| {quantity} +\| +{value} \|$", text, re.M), text
+
+
+@pytest.fixture
+def swept(tmp_path):
+    """A finished 4-row sweep in tmp_path/out (2 chunks): (definition file, folder)."""
+    f = sweep_file(
+        tmp_path, "[axes.q0_3]\nuniform = [0.5, 1.1]\n", run="dt = 0.01\nt_final = 0.5\nsamples = 4\nchunk_size = 2\n"
+    )
+    out = tmp_path / "out"
+    assert main(["sweep", str(f), "--out", str(out), "--no-progress"]) == 0
+    return f, out
+
+
+def test_a_corrupt_manifest_is_named_as_invalid_json(swept, capsys):
+    f, out = swept
+    (out / "manifest.json").write_text('{"hash": "abc", ')
+    capsys.readouterr()
+    assert main(["sweep", str(f), "--out", str(out), "--no-progress"]) == 2
+    line = first_err(capsys)
+    assert line.startswith(f"pmlum: error: {out / 'manifest.json'} is not valid JSON") and "--overwrite" in line
+    assert main(["sweep", str(f), "--out", str(out), "--no-progress", "--overwrite"]) == 0
+
+
+def test_report_says_a_killed_sweep_was_interrupted(swept, capsys):
+    import json
+    import subprocess
+    import sys
+
+    from pmlum_jax.sweep.run import LOCK_NAME
+
+    _, out = swept
+    m = json.loads((out / "manifest.json").read_text())
+    (out / "manifest.json").write_text(json.dumps(dict(m, status="running")))  # as SIGKILL leaves it
+    (out / "chunks" / "chunk_000001.parquet").unlink()
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 0
+    assert first_err(capsys) == (
+        "pmlum: warning: incomplete: 2 of 4 rows (sweep status 'interrupted'); the report covers the finished "
+        "rows only (re-run the sweep command to finish it)"
+    )
+    holder = subprocess.Popen(  # a sweep that runs holds the folder's lock
+        [
+            sys.executable,
+            "-c",
+            "import sys, time, filelock; lock = filelock.FileLock(sys.argv[1]); lock.acquire(); "
+            "print('held', flush=True); time.sleep(60)",
+            str(out / LOCK_NAME),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert main(["report", str(out)]) == 0
+        assert "(sweep status 'running')" in first_err(capsys)
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+
+
+@pytest.mark.parametrize("command", ["sweep", "tune", "simulate"])
+def test_a_file_that_is_not_utf8_is_named(command, tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b'name = "x"\xff\n[base]\n')
+    argv = {"sweep": ["sweep", str(bad), "--dry-run"], "tune": ["tune", str(bad), "--tune", "eta1"]}
+    assert main(argv.get(command, ["simulate", "--params", str(bad)])) == 2
+    assert first_err(capsys) == f"pmlum: error: {bad}: not UTF-8 text (byte 0xff at offset 10)"
+
+
+def test_report_to_an_unwritable_out_is_one_line(swept, capsys):
+    _, out = swept
+    capsys.readouterr()
+    assert main(["report", str(out), "--out", "/proc/x"]) == 2
+    assert first_err(capsys).startswith("pmlum: error: '--out' /proc/x: cannot create or write this folder")

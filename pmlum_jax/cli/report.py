@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from ..errors import UserError
+from ..io import prepare_out_dir
 from ..report import completeness, robustness_report, status_counts
 from ..sweep import load_results
 
@@ -24,6 +25,7 @@ def cmd_report(a):
         raise UserError(f"no parquet files in '{src}'")
     if a.bins < 1:
         raise UserError(f"'--bins' must be an integer >= 1, got {a.bins}")
+    out = prepare_out_dir(Path(a.out) if a.out else src / "report", reuse=True)  # before any work
     df, manifest = load_results(src)
     incomplete = completeness(df, manifest)
     if incomplete:
@@ -33,7 +35,7 @@ def cmd_report(a):
             file=sys.stderr,
         )
     axes = list(manifest.get("axes", []))
-    paths = robustness_report(df, axes, Path(a.out) if a.out else src / "report", bins=a.bins, incomplete=incomplete)
+    paths = robustness_report(df, axes, out, bins=a.bins, incomplete=incomplete)
     if incomplete:
         print(incomplete)
     k = int(status_counts(df)["count"].iloc[0])

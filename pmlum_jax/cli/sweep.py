@@ -73,8 +73,15 @@ def cmd_sweep(a):
         )
     except KeyboardInterrupt:
         raise KeyboardInterrupt(_interrupted(out)) from None
-    print(summarize(df).to_markdown(index=False, floatfmt=".4g"))
+    print(summary_markdown(df))
     print(f"wrote {len(df)} rows to {out}")
+
+
+def summary_markdown(df) -> str:
+    """The sweep's summary table (:func:`~pmlum_jax.sweep.summarize`), counts as integers."""
+    table = summarize(df)
+    table["value"] = [f"{v:d}" if isinstance(v, int) else f"{v:.4g}" for v in table["value"]]
+    return table.to_markdown(index=False, disable_numparse=True, colalign=("left", "right"))
 
 
 def _interrupted(out: Path) -> str:

@@ -31,7 +31,7 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import UserError
-from ..io import folder_lock
+from ..io import folder_lock, lock_held
 from ..simulation import STATUSES, rollout_batch
 from ..stats import outcome_summary
 from . import timing
@@ -290,8 +290,10 @@ def _prepare_folder(d: SweepDefinition, out: Path, chunks, overwrite: bool):
     why = None
     if manifest_path.exists():
         try:
-            old = json.loads(manifest_path.read_text())
-        except ValueError:
+            old = read_manifest(manifest_path)
+        except UserError as e:
+            if not overwrite:
+                raise UserError(f"{e}; use --overwrite or another --out") from None
             old = {}
         if old.get("hash") != h:
             why = f"results of a different sweep definition (hash {old.get('hash')} != {h})"
@@ -449,16 +451,17 @@ def load_results(path) -> tuple[pd.DataFrame, dict]:
     (a folder whose manifest holds no definition is checked for duplicates only). Chunks may be
     missing from an unfinished sweep (``pmlum report`` says so), not from one its manifest
     calls complete; anything else is refused with a one-line
-    :class:`~pmlum_jax.errors.UserError`.
+    :class:`~pmlum_jax.errors.UserError`. A manifest that says ``running`` though no sweep
+    holds the folder's lock (:data:`LOCK_NAME`; the sweep was killed) is returned as
+    ``interrupted``.
     """
     path = Path(path)
     manifest_path = path / "manifest.json"
     if not manifest_path.exists():
         raise UserError(f"{path} is not a sweep result folder (no manifest.json)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except ValueError as e:
-        raise UserError(f"{manifest_path} is not valid JSON ({e})") from None
+    manifest = read_manifest(manifest_path)
+    if manifest.get("status") == "running" and lock_held(path / LOCK_NAME) is False:
+        manifest["status"] = "interrupted"  # no sweep holds the folder's lock: it was killed
     d = chunks = None
     if "definition" in manifest:
         try:
@@ -469,6 +472,18 @@ def load_results(path) -> tuple[pd.DataFrame, dict]:
             raise UserError(f"{manifest_path}: hash {manifest.get('hash')} is not its definition's ({d.hash})")
         chunks = plan_chunks(d, d.rows)
     return _load(path, manifest, d, chunks)
+
+
+def read_manifest(path: Path) -> dict:
+    """A result folder's ``manifest.json``; a one-line :class:`UserError` naming it when it is
+    not a JSON object (not JSON, not UTF-8 text, cut short)."""
+    try:
+        manifest = json.loads(path.read_text())
+    except ValueError as e:
+        raise UserError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(manifest, dict):
+        raise UserError(f"{path} is not valid JSON for a manifest (not an object)")
+    return manifest
 
 
 def _load(path: Path, manifest: dict, d, chunks) -> tuple[pd.DataFrame, dict]:
@@ -511,13 +526,14 @@ def rerun_row(definition, row: int) -> dict:
 
 def summarize(df: pd.DataFrame) -> pd.DataFrame:
     """The sweep's summary table (from :func:`pmlum_jax.stats.outcome_summary`): success
-    rate, quantiles of t_converged and final endpoint error, counts per status."""
+    rate, quantiles of t_converged and final endpoint error, counts per status (the counts as
+    integers: the ``value`` column holds Python ints and floats)."""
     o = outcome_summary(df)
     rows = [("rows", o["n"]), ("success rate", o["success_rate"])]
     rows += [(f"t_converged p{p}", o[f"t_converged_p{p}"]) for p in (10, 50, 90)]
     rows += [(f"final_endpoint_error p{p}", o[f"final_endpoint_error_p{p}"]) for p in (10, 50, 90)]
     rows += [(f"status {s}", o[f"status_{s}"]) for s in STATUSES]
-    return pd.DataFrame(rows, columns=["quantity", "value"])
+    return pd.DataFrame(rows, columns=["quantity", "value"], dtype=object)
 
 
 def dry_run(d: SweepDefinition) -> str:
