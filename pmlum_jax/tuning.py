@@ -61,7 +61,7 @@ import pandas as pd
 
 from .errors import UserError
 from .io import folder_lock
-from .params import BY_NAME, CONTROL
+from .params import BY_NAME, CONTROL, check_values
 from .simulation import STATUSES, rollout_batch
 
 EXCLUDED = ("tol_q", "tol_v")  # define success: tuning them would move the goal, not the controller
@@ -195,8 +195,12 @@ def make_space(d, names, ranges=None, pool=None) -> Space:
             lo, hi = (float(v) for v in ranges[name])
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                 raise UserError(f"'--range' {name}={lo:g}:{hi:g}: needs finite lo < hi")
-            if (p.lo is not None and lo < p.lo) or (p.hi is not None and hi > p.hi):
-                raise UserError(f"'--range' {name}={lo:g}:{hi:g} is outside the declared range: {name} {p.accepted()}")
+            try:  # each end an accepted value: an option declared > 0 takes no 0
+                check_values(param, [lo, hi])
+            except UserError:
+                raise UserError(
+                    f"'--range' {name}={lo:g}:{hi:g} is outside the declared range: {param} {p.accepted()}"
+                ) from None
         elif p.lo is not None and p.hi is not None:
             lo, hi = float(p.lo), float(p.hi)
         elif math.isfinite(start) and start > 0:
@@ -452,6 +456,11 @@ class Settings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise UserError(f"'--{name.replace('_', '-')}' must be an integer >= 1, got {v}")
+        if self.rows > self.train_rows:  # an iteration's rows would repeat training rows
+            raise UserError(
+                f"'--rows' (training rows per iteration, {self.rows}) must be at most '--train-rows' "
+                f"(the training rows they are drawn from, {self.train_rows})"
+            )
         for name in ("sigma", "lr"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -794,8 +803,9 @@ def tune(
 ) -> dict:
     """Tune ``names`` on sweep ``definition`` with ``methods`` and compare on held-out rows.
 
-    Returns ``dict(space, traces, table, metrics, values, paths)``. With ``out``: writes
-    ``tuned.toml`` (the first method's result), ``tuned_<method>.toml`` for each,
+    Returns ``dict(space, traces, table, metrics, values, chosen, paths)``. With ``out``: writes
+    ``tuned.toml`` (the result of the method with the lowest validation objective, ``chosen``;
+    its ``[tuning]`` table names it), ``tuned_<method>.toml`` for each,
     ``comparison.csv``/``.md``, ``history.csv``, ``checks.csv``, ``progress.png`` and a
     checkpoint per method (a second call with the same arguments resumes from it); a folder
     another tuning run is writing to is refused at once (:data:`LOCK_NAME`). Ctrl-C
@@ -837,6 +847,11 @@ def tune(
         return _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, progress, command)
 
 
+def best(traces: list) -> Trace:
+    """The trace with the lowest validation objective (the first of equals)."""
+    return min(traces, key=lambda tr: tr.best_f)
+
+
 def _stamp_fingerprint(stamp: Path) -> str | None:
     """The fingerprint a folder's ``run.json`` records; a one-line :class:`UserError` naming it
     when it is not JSON."""
@@ -873,10 +888,10 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
     for m in methods:
         ckpt = None if out is None else out / f"checkpoint_{m}.pkl"
 
-        def stop(trace, m=m):  # tuned.toml is the first method's: complete, or its best so far
+        def stop(trace, m=m):  # tuned.toml: the best finished method's, else this one's best so far
             if out is not None:
-                first = (traces[0].method, traces[0], "complete") if traces else (m, trace, "interrupted")
-                write_toml(*first, out / "tuned.toml")
+                chosen = (best(traces).method, best(traces), "complete") if traces else (m, trace, "interrupted")
+                write_toml(*chosen, out / "tuned.toml")
 
         bound = tau_max if tau_max is not None or not traces else traces[0].tau_max
         obj = Objective(d.run.t_final, bound, w_tau, w_fail)
@@ -887,12 +902,12 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
     table.insert(1, "rollouts", [0] + [tr.rollouts for tr in traces])
     table.insert(2, "wall_s", [math.nan] + [tr.seconds for tr in traces])
     values = {tr.method: base_values(space, tr.best_z, train) for tr in traces}
+    chosen = best(traces)
     paths = {}
     if out is not None:
-        for i, tr in enumerate(traces):
+        for tr in traces:
             write_toml(tr.method, tr, "complete", out / f"tuned_{tr.method}.toml")
-            if i == 0:
-                write_toml(tr.method, tr, "complete", out / "tuned.toml")
+        write_toml(chosen.method, chosen, "complete", out / "tuned.toml")
         table.to_csv(out / "comparison.csv", index=False)
         (out / "comparison.md").write_text(table.to_markdown(index=False, floatfmt=".4g") + "\n")
         pd.concat([history_frame(space, tr) for tr in traces]).to_csv(out / "history.csv", index=False)
@@ -905,6 +920,7 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
         table=table,
         metrics=mets,
         values=values,
+        chosen=chosen.method,
         paths=paths,
         definition=d,
         pools=pools,

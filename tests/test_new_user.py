@@ -241,3 +241,64 @@ def test_report_to_an_unwritable_out_is_one_line(swept, capsys):
     capsys.readouterr()
     assert main(["report", str(out), "--out", "/proc/x"]) == 2
     assert first_err(capsys).startswith("pmlum: error: '--out' /proc/x: cannot create or write this folder")
+
+
+# ----------------------------------------------------------------------------- tune
+
+TINY_TUNE = """name = "tiny"
+preset = "AAP1"
+[base]
+profile = "robust"
+tol_q = 0.005
+tol_v = 0.005
+eta2 = 0.45
+[run]
+dt = 0.05
+t_final = 100.0
+samples = 16
+[axes.q0_3]
+uniform = [0.7, 0.9]
+"""  # the shape of tests/test_tuning.py (batch 16, 2000 steps): one compile for both files
+
+
+def test_tune_all_writes_the_best_methods_result_and_says_which(tmp_path, capsys):
+    import pandas as pd
+
+    from pmlum_jax.sweep import read_toml
+
+    (tmp_path / "t.toml").write_text(TINY_TUNE)
+    budget = ["--iters", "1", "--train-rows", "16", "--rows", "4", "--pairs", "2", "--check-every", "1"]
+    budget += ["--check-rows", "16", "--held-out-rows", "16", "--no-progress"]
+    out = tmp_path / "o"
+    assert (
+        main(["tune", str(tmp_path / "t.toml"), "--tune", "eta2", "--method", "all", *budget, "--out", str(out)]) == 0
+    )
+    checks = pd.read_csv(out / "checks.csv")
+    best = checks.groupby("method", sort=False)["validation"].min().idxmin()
+    assert best != "es"  # this start: CMA-ES's first step is the better one (ES was written regardless)
+    tuned = read_toml(out / "tuned.toml")
+    assert tuned["tuning"]["method"] == best and tuned["base"] == read_toml(out / f"tuned_{best}.toml")["base"]
+    assert f"tuned.toml holds {best}'s result" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (
+            ["--train-rows", "4", "--rows", "8"],
+            "'--rows' (training rows per iteration, 8) must be at most '--train-rows'",
+        ),
+        (["--range", "e1=0:0.01"], "'--range' e1=0:0.01 is outside the declared range: e1 > 0"),
+        (["--range", "eta1=0.3:1"], "'--range' eta1=0.3:1 is outside the declared range: eta1 in [0, 1)"),
+    ],
+)
+def test_tune_refuses_rows_beyond_the_training_rows_and_ranges_beyond_the_declared(
+    args, msg, tmp_path, capsys, monkeypatch
+):
+    from pmlum_jax import tuning
+
+    monkeypatch.setattr(tuning, "rollout_batch", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    (tmp_path / "t.toml").write_text(TINY_TUNE)
+    assert main(["tune", str(tmp_path / "t.toml"), "--tune", "eta1", "e1", *args, "--out", str(tmp_path / "o")]) == 2
+    line = first_err(capsys)
+    assert line.startswith("pmlum: error: ") and msg in line

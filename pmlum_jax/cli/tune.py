@@ -83,6 +83,8 @@ def cmd_tune(a):
     print(res["table"].to_markdown(index=False, floatfmt=".4g"))
     for m, v in res["values"].items():
         print(f"  {m}: " + ", ".join(f"{k} = {x}" for k, x in v.items()))
+    if len(methods) > 1:
+        print(f"tuned.toml holds {res['chosen']}'s result, the lowest validation objective")
     print(f"wrote {out}/tuned.toml, comparison.md, comparison.csv, history.csv, checks.csv, progress.png")
 
 
