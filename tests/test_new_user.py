@@ -302,3 +302,39 @@ def test_tune_refuses_rows_beyond_the_training_rows_and_ranges_beyond_the_declar
     assert main(["tune", str(tmp_path / "t.toml"), "--tune", "eta1", "e1", *args, "--out", str(tmp_path / "o")]) == 2
     line = first_err(capsys)
     assert line.startswith("pmlum: error: ") and msg in line
+
+
+# ----------------------------------------------------------------------------- horizons
+
+
+@pytest.mark.parametrize("dry", [["--dry-run"], []])
+def test_a_sweep_of_too_many_steps_is_refused_in_one_line(dry, tmp_path, capsys, monkeypatch):
+    from pmlum_jax.sweep import run
+
+    monkeypatch.setattr(run, "rollout_batch", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    f = sweep_file(tmp_path, "[axes.q0_3]\nuniform = [0.5, 1.1]\n", run="dt = 0.01\nt_final = 1e12\nsamples = 4\n")
+    assert main(["sweep", str(f), *dry, "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert first_err(capsys) == (
+        f"pmlum: error: {f}: 'run.t_final' = 1e+12 s at 'run.dt' = 0.01 s makes 1e+14 steps, more than the 1e+08 "
+        "a run may take; use a shorter 'run.t_final' or a larger 'run.dt'"
+    )
+
+
+@pytest.mark.parametrize("argv", [["--t-final", "1e9"], ["--dt", "1e-9", "--t-final", "10"]])
+def test_simulate_of_too_many_steps_is_refused_in_one_line(argv, tmp_path, capsys):
+    """Both aborted with exit 134 (a C++ check failure in XLA)."""
+    assert main(["simulate", *argv, "--out", str(tmp_path / "o")]) == 2
+    line = first_err(capsys)
+    assert line.startswith("pmlum: error: '--t-final' = ") and "more than the 1e+08 a run may take" in line
+    assert not (tmp_path / "o").exists()
+
+
+def test_simulate_refuses_a_trajectory_larger_than_the_memory(tmp_path, capsys, monkeypatch):
+    from pmlum_jax.sweep import definition
+
+    monkeypatch.setattr(definition, "available_memory", lambda: 10**5)
+    assert main(["simulate", "--t-final", "2", "--dt", "0.01", "--out", str(tmp_path / "o")]) == 2
+    assert first_err(capsys) == (
+        "pmlum: error: '--t-final' / '--dt' make 200 steps; recording their trajectory takes about 0.000135 GB, "
+        "more than the 0.0001 GB available on this machine; use a shorter --t-final or a larger --dt"
+    )

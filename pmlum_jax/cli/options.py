@@ -65,10 +65,10 @@ def control_from_args(a, skip=()) -> dict:
 
 def horizon_steps(t_final, dt, t_flag="--t-final", dt_flag="--dt") -> int:
     """The step count of a horizon given by two flags, checked as a sweep's ``t_final`` and
-    ``dt`` are (:func:`~pmlum_jax.simulation.n_steps_for`), the message naming the flags."""
-    from ..simulation import n_steps_for
+    ``dt`` are (:func:`~pmlum_jax.sweep.definition.bounded_steps`), the message naming the flags."""
+    from ..sweep.definition import bounded_steps
 
     try:
-        return n_steps_for(t_final, dt)
+        return bounded_steps(t_final, dt)
     except UserError as e:
         raise UserError(str(e).replace("'t_final'", f"'{t_flag}'").replace("'dt'", f"'{dt_flag}'")) from None

@@ -6,6 +6,7 @@ import argparse
 
 import numpy as np
 
+from ..errors import UserError
 from ..io import new_out_dir, prepare_out_dir
 from ..sweep import read_params
 from .options import add_control_options, control_from_args, floats, horizon_steps
@@ -113,6 +114,7 @@ def cmd_simulate(a):
 
     n_steps = horizon_steps(a.t_final, a.dt)  # first: a t_final that is not a whole number of steps is refused
     scn, meta = case_from_args(a)
+    _check_trajectory_memory(n_steps, len(np.asarray(scn.q0)))
     out = prepare_out_dir(
         a.out if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}"), overwrite=a.overwrite
     )
@@ -163,6 +165,27 @@ def cmd_simulate(a):
 
     plt.close(fig)
     print(f"wrote {out}/summary.json, trajectory.parquet, trajectory.png")
+
+
+# Bytes per recorded value of a step (q, qd, tau of each joint; t, mode, cycle, x, y): the
+# trajectory's copies on its way to Parquet and the figure. Peak resident memory measured over
+# 2e6 more steps at dt = 1 ms: 564 B a step for AAP1 (3 joints; this gives 672), 769 for AAAP1
+# (4 joints; 816).
+TRAJECTORY_VALUE_BYTES = 48
+
+
+def _check_trajectory_memory(n_steps: int, n_links: int):
+    """Refuse (one line) a trajectory too large to record in the memory available now."""
+    from ..sweep.definition import available_memory
+
+    need = TRAJECTORY_VALUE_BYTES * (3 * n_links + 5) * (n_steps + 1)
+    limit = available_memory()
+    if limit is not None and need > limit:
+        raise UserError(
+            f"'--t-final' / '--dt' make {n_steps:,} steps; recording their trajectory takes about "
+            f"{need / 1e9:.3g} GB, more than the {limit / 1e9:.3g} GB available on this machine; use a shorter "
+            f"--t-final or a larger --dt"
+        )
 
 
 def _resolved_settings(a, scn, meta, n_steps) -> dict:

@@ -75,6 +75,25 @@ class Axis:
         return out
 
 
+# The most steps a run may take: 250 x the longest horizon of the studies (400 s at dt = 1 ms),
+# about 40 s for one row here and 1.5 h for a chunk of 1024 (README: 2.5e6 steps/s alone,
+# 1.9e7 trajectory-steps/s in batches); well inside the int32 range of a step count, and the
+# scan's step index (8 B a step) stays under 1 GB.
+MAX_STEPS = 10**8
+
+
+def bounded_steps(t_final, dt) -> int:
+    """The step count of a horizon (:func:`~pmlum_jax.simulation.n_steps_for`), refusing more
+    than :data:`MAX_STEPS` (one line naming ``t_final`` and ``dt``)."""
+    n = n_steps_for(t_final, dt)
+    if n > MAX_STEPS:
+        raise UserError(
+            f"'t_final' = {t_final:g} s at 'dt' = {dt:g} s makes {n:.3g} steps, more than the {MAX_STEPS:.0e} "
+            f"a run may take; use a shorter 't_final' or a larger 'dt'"
+        )
+    return n
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSettings:
     """``[run]``: step, horizon, rows per compiled call, draws per grid point, precision."""
@@ -241,7 +260,7 @@ def load_definition(source, base=None, *, max_bytes=None) -> SweepDefinition:
     if not isinstance(run["float32"], bool):
         fail("run.float32", f"must be true or false, got {run['float32']!r}")
     try:
-        n_steps_for(run["t_final"], run["dt"])
+        bounded_steps(run["t_final"], run["dt"])
     except ValueError as e:
         raise UserError(
             f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")
