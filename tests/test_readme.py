@@ -167,8 +167,10 @@ def test_the_command_table_lists_every_command_and_each_has_a_run():
     "command", [pytest.param(c, marks=pytest.mark.slow) if c == "paper" else c for c in subcommands()]
 )  # paper: 12 cases on two link counts and a DE IK, 18-45 s
 def test_every_documented_command_runs(command, request, workdir):
-    if command == "simulate":  # the set-up's run: a new folder under results/ with its three files
+    if command == "simulate":  # the set-up's run: the new folder the README names, with its three files
         (folder,) = (request.getfixturevalue("setup_run")[0] / "results").iterdir()
+        named = re.search(r"`results/([\w-]+)<time>/`", section("Set-up"))
+        assert named and re.fullmatch(re.escape(named.group(1)) + r"\d{8}-\d{6}-\d{6}", folder.name), folder.name
         for name in ("summary.json", "trajectory.parquet", "trajectory.png"):
             assert (folder / name).stat().st_size > 0, name
     elif command == "sweep":
