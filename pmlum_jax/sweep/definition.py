@@ -76,9 +76,9 @@ class Axis:
 
 
 # The most steps a run may take: 250 x the longest horizon of the studies (400 s at dt = 1 ms),
-# about 40 s for one row here and 1.5 h for a chunk of 1024 (README: 2.5e6 steps/s alone,
-# 1.9e7 trajectory-steps/s in batches); well inside the int32 range of a step count, and the
-# scan's step index (8 B a step) stays under 1 GB.
+# about 40 s for one row and 1.5 h for a chunk of 1024 at the README's rates (150 000 steps in
+# 0.059 s alone, 1.88e7 trajectory-steps/s in batches); inside the int32 range of a step count,
+# and the scan's step index (8 B a step) stays under 1 GB.
 MAX_STEPS = 10**8
 
 
