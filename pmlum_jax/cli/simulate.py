@@ -6,11 +6,16 @@ import argparse
 
 import numpy as np
 
+from ..errors import UserError
 from ..io import new_out_dir, prepare_out_dir
 from ..sweep import read_params
 from .options import add_control_options, control_from_args, floats, horizon_steps
 
 PAPER_SKIP = ("P", "D")  # each paper case has its own gains
+PARAMS_RULE = (
+    "an option that both a flag and the file set takes the flag's value, --profile included; "
+    "one that neither sets takes the profile's (paper by default)"
+)
 
 
 def add_case_options(p: argparse.ArgumentParser):
@@ -35,15 +40,15 @@ def add_case_options(p: argparse.ArgumentParser):
     p.add_argument("--float32", action="store_true", help="single precision (default float64)")
     p.add_argument(
         "--params",
-        help="TOML file with a [base] table of controller parameters "
-        "(e.g. the output of 'pmlum tune'); flags given on the command line win",
+        help=f"TOML file with a [base] table of controller options (e.g. pmlum tune's tuned.toml); {PARAMS_RULE}",
     )
 
 
 def case_from_args(a) -> tuple:
     """(scenario, meta) of a paper case with the command-line overrides applied.
 
-    Precedence of a controller parameter: its flag, then ``--params``, then the profile.
+    Each controller option, ``profile`` included, comes from its flag if given, else from the
+    ``--params`` file, else from the profile (:data:`PARAMS_RULE`).
     """
     import jax.numpy as jnp
 
@@ -52,8 +57,9 @@ def case_from_args(a) -> tuple:
     from ..model import endpoint
     from ..simulation import make_scenario
 
-    ctrl = dict(read_params(a.params), **control_from_args(a)) if a.params else control_from_args(a)
-    profile = ctrl.pop("profile", None) if a.profile is None else a.profile
+    ctrl = dict(read_params(a.params) if a.params else {}, **control_from_args(a))  # a flag wins
+    profile = a.profile or ctrl.pop("profile", None) or "paper"
+    ctrl.pop("profile", None)
     c = paper_case(a.preset, a.case, q0_signs=a.q0_signs, vel_sign=a.vel_sign, dist_joints=_dist_joints(a.dist_joints))
     meta = c.pop("meta")
     n = len(c["q0"])
@@ -69,7 +75,7 @@ def case_from_args(a) -> tuple:
         c["dist"] = disturbance_vector(n, a.dist, _dist_joints(a.dist_joints))
     arm = c.pop("arm")
     ctrl = {"P": c.pop("P"), "D": c.pop("D"), **ctrl}
-    meta["profile"] = profile or "paper"
+    meta["profile"] = profile
     scn = make_scenario(
         arm,
         c.pop("q0"),
@@ -108,6 +114,7 @@ def cmd_simulate(a):
 
     n_steps = horizon_steps(a.t_final, a.dt)  # first: a t_final that is not a whole number of steps is refused
     scn, meta = case_from_args(a)
+    _check_trajectory_memory(n_steps, len(np.asarray(scn.q0)))
     out = prepare_out_dir(
         a.out if a.out else new_out_dir(f"simulate-{meta['preset']}-{meta['case']}"), overwrite=a.overwrite
     )
@@ -158,6 +165,27 @@ def cmd_simulate(a):
 
     plt.close(fig)
     print(f"wrote {out}/summary.json, trajectory.parquet, trajectory.png")
+
+
+# Bytes per recorded value of a step (q, qd, tau of each joint; t, mode, cycle, x, y): the
+# trajectory's copies on its way to Parquet and the figure. Peak resident memory measured over
+# 2e6 more steps at dt = 1 ms: 564 B a step for AAP1 (3 joints; this gives 672), 769 for AAAP1
+# (4 joints; 816).
+TRAJECTORY_VALUE_BYTES = 48
+
+
+def _check_trajectory_memory(n_steps: int, n_links: int):
+    """Refuse (one line) a trajectory too large to record in the memory available now."""
+    from ..sweep.definition import available_memory
+
+    need = TRAJECTORY_VALUE_BYTES * (3 * n_links + 5) * (n_steps + 1)
+    limit = available_memory()
+    if limit is not None and need > limit:
+        raise UserError(
+            f"'--t-final' / '--dt' make {n_steps:,} steps; recording their trajectory takes about "
+            f"{need / 1e9:.3g} GB, more than the {limit / 1e9:.3g} GB available on this machine; use a shorter "
+            f"--t-final or a larger --dt"
+        )
 
 
 def _resolved_settings(a, scn, meta, n_steps) -> dict:

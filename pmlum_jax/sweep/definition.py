@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 import tomllib
 
+from ..draws import MAX_STD
 from ..errors import UserError
 from ..loop import HARDWARE, is_off
 from ..model import PRESETS, Arm
@@ -74,6 +75,25 @@ class Axis:
             if v is not None:
                 out[k] = list(v) if k == "values" else v
         return out
+
+
+# The most steps a run may take: 250 x the longest horizon of the studies (400 s at dt = 1 ms),
+# about 40 s for one row and 1.5 h for a chunk of 1024 at the README's rates (150 000 steps in
+# 0.059 s alone, 1.88e7 trajectory-steps/s in batches); inside the int32 range of a step count,
+# and the scan's step index (8 B a step) stays under 1 GB.
+MAX_STEPS = 10**8
+
+
+def bounded_steps(t_final, dt) -> int:
+    """The step count of a horizon (:func:`~pmlum_jax.simulation.n_steps_for`), refusing more
+    than :data:`MAX_STEPS` (one line naming ``t_final`` and ``dt``)."""
+    n = n_steps_for(t_final, dt)
+    if n > MAX_STEPS:
+        raise UserError(
+            f"'t_final' = {t_final:g} s at 'dt' = {dt:g} s makes {n:.3g} steps, more than the {MAX_STEPS:.0e} "
+            f"a run may take; use a shorter 't_final' or a larger 'dt'"
+        )
+    return n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,7 +292,7 @@ def load_definition(source, base=None, *, max_bytes=None) -> SweepDefinition:
     if not isinstance(run["float32"], bool):
         fail("run.float32", f"must be true or false, got {run['float32']!r}")
     try:
-        n_steps_for(run["t_final"], run["dt"])
+        bounded_steps(run["t_final"], run["dt"])
     except ValueError as e:
         raise UserError(
             f"{where}: " + str(e).replace("'t_final'", "'run.t_final'").replace("'dt'", "'run.dt'")
@@ -435,6 +455,8 @@ def read_toml(path) -> dict:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"{path}: not valid TOML ({e})") from None
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not UTF-8 text (byte {e.object[e.start]:#04x} at offset {e.start})") from None
 
 
 def read_params(path) -> dict:
@@ -499,11 +521,21 @@ def _check_axis(name, spec, fail) -> dict:
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())
         ):
             fail(f"{key}.normal", f"must be a table of numbers mean, std and optional low, high, got {v!r}")
+        for k in ("mean", "std"):
+            if not np.isfinite(v[k]):
+                fail(f"{key}.normal.{k}", f"must be finite, got {v[k]}")
         if v["std"] <= 0:
             fail(f"{key}.normal.std", f"must be > 0, got {v['std']}")
         lo, hi = float(v.get("low", -np.inf)), float(v.get("high", np.inf))
         if lo >= hi:
             fail(f"{key}.normal", f"needs low < high, got low={lo} high={hi}")
+        far = max((lo - v["mean"]) / v["std"], (v["mean"] - hi) / v["std"])  # the nearer bound, in std
+        if far > MAX_STD:
+            fail(
+                f"{key}.normal",
+                f"has [low, high] = [{lo:g}, {hi:g}] {far:.3g} std from the mean {v['mean']:g}: it holds almost "
+                f"none of the normal's mass; accepted: a bound within {MAX_STD:g} std of the mean",
+            )
         out = {"kind": "normal", "mean": float(v["mean"]), "std": float(v["std"]), "low": lo, "high": hi}
     if "zip" in spec:
         if out["kind"] != "grid":
