@@ -122,6 +122,30 @@ def check(values: dict, dt, t_final=None, key=lambda name: f"'{name}'"):
             )
 
 
+STIFF = 2.0  # the most friction slope x dt / inertia RK4 is given (its stability limit on the real axis: 2.79)
+
+
+def check_stiffness(arm, cfg, dt, key=lambda name: f"'{name}'"):
+    """Refuse a friction too stiff for RK4 at ``dt``: on joint i, the slope ``b + cf / v_s``
+    [N m s/rad] times ``dt`` over a lower bound of the joint's inertia, ``sum_{k>=i} J_k +
+    m_i l_i^2``, must stay below :data:`STIFF` (else the step, not the friction, decides the
+    motion). ``arm`` and ``cfg`` (the plant's friction) may have a leading batch axis."""
+    J, m, l = (np.asarray(x, float) for x in (arm.J, arm.m, arm.l))
+    inertia = np.flip(np.cumsum(np.flip(J, -1), -1), -1) + m * l**2
+    slope = (
+        np.asarray(cfg.viscous, float) + np.asarray(cfg.coulomb, float) / np.asarray(cfg.coulomb_v, float)[..., None]
+    )
+    ratio = slope * dt / inertia
+    if np.any(ratio > STIFF):
+        i = np.unravel_index(np.argmax(ratio), ratio.shape)
+        j = i[-1]
+        raise UserError(
+            f"{key('coulomb')} / coulomb_v and {key('viscous')} give joint {j + 1} a friction slope of "
+            f"{slope[i]:.3g} N m s/rad, too stiff for RK4 at dt = {dt:g} s (at most "
+            f"{STIFF * inertia[i] / dt:.3g} here): raise coulomb_v or lower dt"
+        )
+
+
 def resolve(n: int, given: dict) -> dict:
     """Validated values of every option (the defaults, overridden by ``given``; ``None`` keeps
     the default); per-joint options as arrays of n (joints) or n - 1 (active) entries."""

@@ -454,6 +454,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     dt = scn.dt
     t = k * dt
     m = scn.q0.shape[0] - 1
+    finish = _book(scn, c, ev, st, t)
     # the cycle's input at the three stage times, once (every stage selects the half-cycle by the midpoint)
     t_mid = t + dt / 2
     zero = jnp.zeros_like(t)
@@ -473,7 +474,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     q, qd = rk4_step(
         _vector_field, t, (c.q, c.qd), dt, scn, st, c.d_hat, token, flags, coef, hold, k1=(c.qd, qdd), inputs=plans
     )
-    new = _book(scn, c, ev, st, t, (q, qd), tau_a, jnp.stack(M_ctrl[-1]))
+    new = finish((q, qd), tau_a, M_ctrl[-1])
     observing = flags.observing if scn.hw is None else flags.observing & flags.continuous
     new = new._replace(d_hat=C.when(observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat))
     if scn.hw is not None:  # a sampled row keeps what its update decided
@@ -517,10 +518,11 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
     return h, jnp.where(now, d_hat, c.d_hat), jnp.where(now, Mp, c.Mp_prev)
 
 
-def _book(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, t, x, tau_a, Mp) -> Carry:
-    """The carry after a step from ``c`` to the state ``x`` in mode ``st``, with the applied
-    active torques ``tau_a`` (a list) and the passive row ``Mp`` of the controller's M:
-    the step's metrics on top of ``ev`` (those of the state at its start)."""
+def _book(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, t):
+    """The step's metrics from ``c`` in mode ``st`` on top of ``ev`` (those of the state at
+    its start): ``finish(x, tau_a, Mp)`` gives the carry after the step to the state ``x``
+    with the applied active torques ``tau_a`` and the passive row ``Mp`` of the controller's
+    M (lists). What needs only the step's start is computed (traced) here, first."""
     dt = scn.dt
     bad = ev.diverged
     switched = (c.steer.mode == C.STAGE1) & (st.mode == C.STEER)
@@ -528,17 +530,23 @@ def _book(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, t, x, tau_a, Mp)
     late = t - c.steer.t_c - c.steer.T
     first_end = (c.steer.mode == C.STEER) & (c.steer.n_cycles == 1) & (late >= -1e-6 * dt)
     pl_end = jnp.stack([c.q[-1] - c.qd[-1] * late, c.qd[-1]])
-    return ev._replace(
-        q=jnp.where(bad, c.q, x[0]),
-        qd=jnp.where(bad, c.qd, x[1]),
-        steer=st,  # a diverged row is frozen
-        t_switch=_first(c.t_switch, switched, t),
-        max_abs_tau=jnp.maximum(c.max_abs_tau, jnp.where(bad, 0.0, reduce(jnp.maximum, [jnp.abs(a) for a in tau_a]))),
-        A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
-        T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
-        pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
-        Mp_prev=Mp,
-    )
+
+    def finish(x, tau_a, Mp) -> Carry:
+        return ev._replace(
+            q=jnp.where(bad, c.q, x[0]),
+            qd=jnp.where(bad, c.qd, x[1]),
+            steer=st,  # a diverged row is frozen
+            t_switch=_first(c.t_switch, switched, t),
+            max_abs_tau=jnp.maximum(
+                c.max_abs_tau, jnp.where(bad, 0.0, reduce(jnp.maximum, [jnp.abs(a) for a in tau_a]))
+            ),
+            A_first=jnp.where(jnp.isnan(c.A_first) & switched, st.A, c.A_first),
+            T_first=jnp.where(jnp.isnan(c.T_first) & switched, st.T, c.T_first),
+            pl_cycle1=jnp.where(jnp.isnan(c.pl_cycle1[0]) & first_end, pl_end, c.pl_cycle1),
+            Mp_prev=jnp.stack(Mp),
+        )
+
+    return finish
 
 
 def _final(scn: Scenario, c: Carry, n_steps: int) -> Carry:
@@ -767,6 +775,7 @@ def make_scenario(
     if hardware or not loop.is_off(values):
         slots = int(values["delay"]) + 1 if hw_slots is None else int(hw_slots)
         hw = loop.build(values, dt, loop.noise_key(int(noise_seed), 0), slots)
+        loop.check_stiffness(arm if arm_plant is None else arm_plant, hw.plant, dt)
     plant = arm if arm_plant is None else arm_plant
     if int(plant.m.shape[-1]) != n:
         raise UserError(f"'arm_plant' has {plant.m.shape[-1]} links, expected {n}")

@@ -21,7 +21,7 @@ from ..errors import UserError
 from ..ik import solve_ik
 from ..loop import BY_NAME as HW_BY_NAME
 from ..loop import check as check_hardware
-from ..loop import noise_key
+from ..loop import check_stiffness, noise_key
 from ..model import Arm, scale_arm
 from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_column, check_values
 from ..simulation import cast, make_scenario
@@ -241,6 +241,9 @@ def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
         where = {hw_option(k): f"axes.{k}" for k in d.hw_axes}
         try:
             check_hardware(values, d.run.dt, d.run.t_final, key=lambda name: f"'{where.get(name, 'base.' + name)}'")
+            for _, group in groups(d, rows):
+                batch = rows_scenario(d, group)[0]
+                check_stiffness(batch.arm, batch.hw.plant, d.run.dt, key=lambda name: f"'{name}'")
         except UserError as e:
             fail(*str(e)[1:].split("' ", 1))
     errors = [k for k in d.axes if k.startswith("model_error")]
