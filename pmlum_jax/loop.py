@@ -59,9 +59,10 @@ PULSE_INDEX = 2**31 - 1  # the index of the pulses' draw in a row's noise stream
 
 class Hardware(NamedTuple):
     """One row's uncertainties (a leading batch axis in a sweep): the stages' configs, the
-    control period in steps (0: continuous), the row's noise key and ``slots``, whose static
-    length (largest delay + 1) is the length of the sensor's delay buffer; ``drawn``: the
-    row's pulses, drawn once before a rollout (:func:`with_pulses`)."""
+    control period in steps (0: continuous), the row's ``(seed, row)`` (uint32), and
+    ``slots``, whose static length (largest delay + 1) is the length of the sensor's delay
+    buffer. :func:`prepare` gives, once before a rollout, ``key`` the row's noise key and
+    ``drawn`` its pulses."""
 
     plant: plant.PlantCfg
     actuator: actuator.ActuatorCfg
@@ -69,8 +70,9 @@ class Hardware(NamedTuple):
     estimator: estimator.EstimatorCfg
     pulses: perturbation.PulseCfg
     period: jnp.ndarray
-    key: jnp.ndarray
+    seed_row: jnp.ndarray
     slots: jnp.ndarray
+    key: jnp.ndarray | None = None
     drawn: perturbation.Pulses | None = None
 
 
@@ -159,14 +161,14 @@ def resolve(n: int, given: dict) -> dict:
     return out
 
 
-def noise_key(seed: int, row: int):
-    """The noise stream of row ``row`` of seed ``seed``: ``fold_in(fold_in(PRNGKey(seed), row), NOISE_STREAM)``."""
-    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), row), NOISE_STREAM)
+def noise_key(seed_row):
+    """The noise stream of ``(seed, row)``: ``fold_in(fold_in(PRNGKey(seed), row), NOISE_STREAM)``."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed_row[0]), seed_row[1]), NOISE_STREAM)
 
 
-def build(values: dict, dt: float, key, slots: int) -> Hardware:
+def build(values: dict, dt: float, seed_row, slots: int) -> Hardware:
     """The :class:`Hardware` of validated ``values`` (:func:`resolve`; a leading batch axis
-    allowed, then ``key`` is one per row) with a delay buffer of ``slots`` readings."""
+    allowed, then ``seed_row`` is one pair per row) with a delay buffer of ``slots`` readings."""
 
     def cfg(cls, opts):
         return cls(**{p.name: jnp.asarray(values[p.name], float) for p in opts})
@@ -179,7 +181,7 @@ def build(values: dict, dt: float, key, slots: int) -> Hardware:
         estimator=cfg(estimator.EstimatorCfg, estimator.OPTIONS),
         pulses=cfg(perturbation.PulseCfg, perturbation.OPTIONS),
         period=jnp.asarray(period),
-        key=jnp.asarray(key),
+        seed_row=jnp.asarray(np.asarray(seed_row, np.uint32)),
         slots=jnp.zeros(period.shape + (slots,)),
     )
 
@@ -194,9 +196,10 @@ def init_state(hw: Hardware, q0, qd0) -> HwState:
     return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m])
 
 
-def with_pulses(hw: Hardware, n: int) -> Hardware:
-    """``hw`` with its row's pulses drawn (from the row's key, index :data:`PULSE_INDEX`)."""
-    return hw._replace(drawn=perturbation.draw(hw.pulses, jax.random.fold_in(hw.key, PULSE_INDEX), n))
+def prepare(hw: Hardware, n: int) -> Hardware:
+    """``hw`` with its row's noise key and its pulses (drawn from the key, index :data:`PULSE_INDEX`)."""
+    key = noise_key(hw.seed_row)
+    return hw._replace(key=key, drawn=perturbation.draw(hw.pulses, jax.random.fold_in(key, PULSE_INDEX), n))
 
 
 def tick(hw: Hardware, k):

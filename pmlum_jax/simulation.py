@@ -594,7 +594,7 @@ def _run(scn: Scenario, n_steps: int, record: bool, token):
     """:func:`rollout` of a batch (leading axis on every leaf): one ``lax.scan`` of :func:`_step`."""
     coef = jax.vmap(_coefficients)(scn)  # once per row, outside the loop
     if scn.hw is not None:  # the pulses too
-        scn = scn._replace(hw=jax.vmap(partial(loop.with_pulses, n=scn.q0.shape[-1]))(scn.hw))
+        scn = scn._replace(hw=jax.vmap(partial(loop.prepare, n=scn.q0.shape[-1]))(scn.hw))
     c, traj = jax.lax.scan(partial(_step, scn, coef, record, token), jax.vmap(_init)(scn), jnp.arange(n_steps))
     met = jax.vmap(lambda s, c: metrics(s, _final(s, c, n_steps)))(scn, c)
     return met, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj) if record else None)
@@ -774,7 +774,7 @@ def make_scenario(
     hw = None
     if hardware or not loop.is_off(values):
         slots = int(values["delay"]) + 1 if hw_slots is None else int(hw_slots)
-        hw = loop.build(values, dt, loop.noise_key(int(noise_seed), 0), slots)
+        hw = loop.build(values, dt, (int(noise_seed), 0), slots)
         loop.check_stiffness(arm if arm_plant is None else arm_plant, hw.plant, dt)
     plant = arm if arm_plant is None else arm_plant
     if int(plant.m.shape[-1]) != n:

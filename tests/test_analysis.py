@@ -227,3 +227,43 @@ def test_tuning_figures_from_their_tables_are_whole_and_unzoomed():
     stars = [ln for ln in fig.axes[0].lines if ln.get_marker() == "*" and len(ln.get_xdata())]
     assert [(ln.get_xdata()[0], ln.get_ydata()[0]) for ln in stars] == [(5, 0.5), (10, 0.72)]
     plt.close("all")
+
+
+@pytest.mark.slow  # ~45 s: nine small sweeps
+def test_robustness_quick(tmp_path):
+    from analysis import robustness
+
+    res = robustness.main(["--quick", "--out", str(tmp_path)])
+    text = _page(tmp_path / "robustness.md")
+    assert "## Breakdown levels" in text and "## The laboratory arm" in text and "## The Coulomb model" in text
+    for c in robustness.CRITERIA:
+        if c.key in robustness.QUICK:
+            _image(tmp_path / "robustness" / f"{c.key}.png")
+            for p in robustness.PROFILES:
+                t = res["tables"][(c.key, p)]
+                assert list(t["rows"]) == [4, 4] and (t["lo"] <= t["rate"]).all() and (t["rate"] <= t["hi"]).all()
+    long = pd.read_csv(tmp_path / "robustness" / "success_by_level.csv")
+    assert set(long["profile"]) == set(robustness.PROFILES)
+
+
+def test_robustness_breakdown_is_the_first_level_below_the_threshold():
+    from analysis.robustness import CRITERIA, breakdown, scores
+
+    assert breakdown([0, 1, 2, 3], [1.0, 0.95, 0.6, 0.95], 0.9) == 2  # the first, not the last
+    assert breakdown([0, 1], [1.0, 0.95], 0.9) is None
+    signed = next(c for c in CRITERIA if c.signed)
+    table = pd.DataFrame({"level": [-0.2, -0.1, 0.0, 0.1, 0.2], "rate": [0.4, 0.8, 1.0, 0.95, 0.85]})
+    s = scores(signed, table)
+    assert s[("-", 0.9)] == -0.1 and s[("-", 0.5)] == -0.2 and s[("+", 0.9)] == 0.2 and s[("+", 0.5)] is None
+
+
+def test_every_robustness_criterion_is_a_valid_sweep():
+    """Each criterion's definition (and the laboratory arm's) loads: its axes, levels and
+    steps pass the sweep checks (a stiff friction level would be refused)."""
+    from analysis import robustness
+    from pmlum_jax.sweep import load_definition
+
+    for c in robustness.CRITERIA:  # the profiles differ in [base] controller options only
+        assert len(load_definition(robustness.definition(c, "tuned", quick=False)).rows) == 200 * len(c.levels)
+    assert len(load_definition(robustness.scale_definition(quick=False)).rows) == 200 * 9
+    assert len(load_definition(robustness.hardware_definition("robust", quick=False)).rows) == 200

@@ -25,7 +25,7 @@ Q_D = [1.4290, -1.0792, -1.8458]
 
 def _plant(**kw):
     values = loop.resolve(3, kw)
-    return loop.build(values, 0.01, jax.random.PRNGKey(0), 1).plant
+    return loop.build(values, 0.01, (0, 0), 1).plant
 
 
 def _rotor(cfg, inertia, qd0, dt, n):
@@ -89,7 +89,7 @@ def test_zero_order_hold_on_a_linear_plant_matches_the_discrete_time_solution(la
     RK4 against the exact discretisation of the plant with its lag over a control period."""
     P, D, dt, N, periods = 4.0, 3.0, 1e-3, 5, 60
     values = loop.resolve(2, {"lag": lag, "control_period": N * dt})
-    hw = loop.build(values, dt, jax.random.PRNGKey(0), 1)
+    hw = loop.build(values, dt, (0, 0), 1)
     x, tau_act, cmd = jnp.asarray([1.0, -0.5]), jnp.zeros(1), jnp.zeros(1)
     sim = []
     for k in range(N * periods):
@@ -138,7 +138,7 @@ def test_a_k_period_delay_shifts_the_controllers_input_by_exactly_k_periods(dela
     update j is the true state of update j - k (the initial state before)."""
     n, N, steps = 3, 2, 24
     values = loop.resolve(n, {"control_period": N * 0.01, "delay": delay})
-    hw = loop.build(values, 0.01, jax.random.PRNGKey(0), delay + 1)
+    hw = loop.prepare(loop.build(values, 0.01, (0, 0), delay + 1), n)
     traj = [(jnp.full(n, 0.1 * k), jnp.full(n, -0.01 * k)) for k in range(steps)]
     h = loop.init_state(hw, *traj[0])
     views = []
@@ -281,10 +281,10 @@ def test_the_counter_based_noise_is_standard_normal_and_independent():
     from scipy.stats import kstest
 
     values = loop.resolve(3, {"control_period": 0.01, "angle_noise": 1e-3})
-    hw = loop.build(values, 0.01, loop.noise_key(0, 0), 1)
+    hw = loop.prepare(loop.build(values, 0.01, (0, 0), 1), 3)
     x = np.asarray(jax.vmap(lambda k: loop.draws(hw, k, 0, 8))(jnp.arange(3000)))
     assert kstest(x.ravel(), "norm").pvalue > 1e-3
     assert abs(x.mean()) < 0.03 and abs(x.std() - 1) < 0.03
     assert abs(np.corrcoef(x[:-1, 0], x[1:, 0])[0, 1]) < 0.06 and abs(np.corrcoef(x[:, 0], x[:, 1])[0, 1]) < 0.06
-    other = hw._replace(key=loop.noise_key(0, 1))
+    other = loop.prepare(hw._replace(seed_row=jnp.asarray([0, 1], jnp.uint32)), 3)
     assert not np.array_equal(np.asarray(loop.draws(other, 5, 0, 8)), x[5])

@@ -21,7 +21,7 @@ from ..errors import UserError
 from ..ik import solve_ik
 from ..loop import BY_NAME as HW_BY_NAME
 from ..loop import check as check_hardware
-from ..loop import check_stiffness, noise_key
+from ..loop import check_stiffness
 from ..model import Arm, scale_arm
 from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_column, check_values
 from ..simulation import cast, make_scenario
@@ -183,7 +183,7 @@ def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
 
 def _rows_hardware(d: SweepDefinition, rows: pd.DataFrame, hw):
     """The rows' :class:`~pmlum_jax.loop.Hardware`: the base's, the uncertainty axes written
-    into its leaves, and each row's noise stream (``loop.noise_key(seed, row)``)."""
+    into its leaves, and each row's ``(seed, row)``, its noise stream (``loop.noise_key``)."""
     stages = {name: getattr(hw, name)._asdict() for name in ("plant", "actuator", "sensor", "estimator", "pulses")}
     where = {p: st for st, cfg in stages.items() for p in cfg}
     period = np.asarray(hw.period)
@@ -197,9 +197,9 @@ def _rows_hardware(d: SweepDefinition, rows: pd.DataFrame, hw):
             leaf[:] = v.reshape((-1,) + (1,) * (leaf.ndim - 1))
         else:
             leaf[:, int(name.rpartition("_")[2]) - 1] = v
-    keys = np.asarray(jax.vmap(lambda r: noise_key(d.seed, r))(rows["row"].to_numpy()))
+    seed_row = np.stack([np.full(len(rows), d.seed), rows["row"].to_numpy()], axis=-1).astype(np.uint32)
     return hw._replace(
-        **{name: type(getattr(hw, name))(**cfg) for name, cfg in stages.items()}, period=period, key=keys
+        **{name: type(getattr(hw, name))(**cfg) for name, cfg in stages.items()}, period=period, seed_row=seed_row
     )
 
 
