@@ -7,13 +7,13 @@ Split by concern: :mod:`.definition` (the schema, its validation, the frozen
 """
 
 from .definition import BASE_KEYS as BASE_KEYS
-from .definition import PARAM_KEYS as PARAM_KEYS
 from .definition import Axis as Axis
 from .definition import RunSettings as RunSettings
 from .definition import SweepDefinition as SweepDefinition
 from .definition import load_definition as load_definition
 from .definition import read_params as read_params
 from .definition import read_toml as read_toml
+from .keys import PARAM_KEYS as PARAM_KEYS
 from .rows import build_rows as build_rows
 from .rows import plan_chunks as plan_chunks
 from .rows import rows_scenario as rows_scenario

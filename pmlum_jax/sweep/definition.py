@@ -25,8 +25,10 @@ import tomllib
 
 from ..errors import UserError
 from ..model import PRESETS, Arm
-from ..params import CONTROL, PROFILES, SCALARS, check_profile
+from ..params import SCALARS, check_profile
 from ..simulation import n_steps_for
+from .keys import ARM_FIELDS, CATEGORICAL, PARAM_KEYS, SWITCH_NAMES
+from .rows import base_keys, build_rows, check_rows, make_base_scenario
 
 TOP_KEYS = ("name", "seed", "preset", "arm", "case", "base", "run", "axes")
 RUN_KEYS = {"dt": 0.01, "t_final": 150.0, "chunk_size": 1024, "samples": 1, "float32": False}
@@ -43,12 +45,8 @@ SCENARIO_KEYS = (
     "q0_signs",
     "vel_sign",
 )
-PARAM_KEYS = ("profile",) + tuple(p.name for p in CONTROL)  # the keys of a parameter file's [base]
 BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS
-CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
 AXIS_KINDS = ("values", "linspace", "uniform", "normal")
-ARM_FIELDS = ("m", "L", "l", "J")
-SWITCH_NAMES = tuple(p.name for p in CONTROL if p.kind == "switch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,16 +139,12 @@ class SweepDefinition:
     @functools.cached_property
     def rows(self) -> pd.DataFrame:
         """One row per trajectory (:func:`pmlum_jax.sweep.rows.build_rows`)."""
-        from .rows import build_rows
-
         return build_rows(self)
 
     def base_scenario(self, preset_name, case: str, profile: str):
         """``(scenario, dist mask)`` of one (preset, case, profile), built once."""
         key = (preset_name, case, profile)
         if key not in self._bases:
-            from .rows import make_base_scenario
-
             self._bases[key] = make_base_scenario(self, preset_name, case, profile)
         return self._bases[key]
 
@@ -283,8 +277,6 @@ def load_definition(source, base=None, *, max_bytes=None) -> SweepDefinition:
             check_profile(base["profile"])
         except UserError as e:
             fail("base.profile", str(e))
-    from .rows import base_keys, check_rows
-
     sweep = SweepDefinition(**d, raw=raw)
     # Build every base once: bad base values, contradictions and unreachable targets fail here.
     for p in presets:

@@ -4,12 +4,15 @@ Grid axes form a Cartesian product; random axes draw per row from a key derived 
 ``(seed, row)``, so a row can be re-run alone and gives the same result. A chunk of rows
 becomes one stacked :class:`~pmlum_jax.simulation.Scenario`: the base scenario of the row's
 (preset, case, profile) with the axis values written into its leaves.
+
+Every ``d`` here is a :class:`~pmlum_jax.sweep.definition.SweepDefinition`. This module does
+not import it: definition.py imports this one (``SweepDefinition.rows``, its checks), and the
+keys both need live in :mod:`.keys`, so the imports run one way (tests/test_imports.py).
 """
 
 from __future__ import annotations
 
 import itertools
-from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
@@ -22,13 +25,10 @@ from ..ik import solve_ik
 from ..model import Arm, scale_arm
 from ..params import BY_NAME, CONTROL, PROFILES, SCALARS, check_values
 from ..simulation import cast, make_scenario
-from .definition import ARM_FIELDS, CATEGORICAL, PARAM_KEYS, SWITCH_NAMES
-
-if TYPE_CHECKING:
-    from .definition import SweepDefinition
+from .keys import ARM_FIELDS, CATEGORICAL, PARAM_KEYS, SWITCH_NAMES
 
 
-def build_rows(d: SweepDefinition) -> pd.DataFrame:
+def build_rows(d) -> pd.DataFrame:
     """One row per trajectory: ``row`` and one column per axis.
 
     Grid axes form a Cartesian product (axes sharing a ``zip`` label advance together);
@@ -79,14 +79,14 @@ def build_rows(d: SweepDefinition) -> pd.DataFrame:
     return pd.DataFrame(frame)
 
 
-def base_keys(d: SweepDefinition) -> list[tuple[str, str]]:
+def base_keys(d) -> list[tuple[str, str]]:
     """The (case, profile) pairs the rows of ``d`` start from."""
     cases = d.axes["case"].values if "case" in d.axes else [d.case]
     profiles = d.axes["profile"].values if "profile" in d.axes else [d.base.get("profile", "paper")]
     return [(c, p) for c in dict.fromkeys(cases) for p in dict.fromkeys(profiles)]
 
 
-def make_base_scenario(d: SweepDefinition, preset_name, case: str, profile: str):
+def make_base_scenario(d, preset_name, case: str, profile: str):
     """The validated base scenario of one (preset, case, profile) and the disturbance joints
     mask (use :meth:`SweepDefinition.base_scenario`, which builds each once)."""
     base = d.base
@@ -119,7 +119,7 @@ def make_base_scenario(d: SweepDefinition, preset_name, case: str, profile: str)
     return scn, mask
 
 
-def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
+def rows_scenario(d, rows: pd.DataFrame):
     """Stacked :class:`Scenario` of ``rows`` (all of one preset, so one link count)."""
     preset_name = rows["preset"].iloc[0] if "preset" in rows else d.preset
     B = len(rows)
@@ -174,7 +174,7 @@ def rows_scenario(d: SweepDefinition, rows: pd.DataFrame):
     return batch, B
 
 
-def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
+def check_rows(d, rows: pd.DataFrame, fail):
     """Vectorised range checks of every axis value (from the declarations), before any compute."""
     if len(rows) == 0:
         fail("axes", "produce no rows")
@@ -210,14 +210,14 @@ def check_rows(d: SweepDefinition, rows: pd.DataFrame, fail):
                 fail(f"axes.{'/'.join(errors)}", f"gives an invalid plant for some rows: {e}")
 
 
-def groups(d: SweepDefinition, rows: pd.DataFrame):
+def groups(d, rows: pd.DataFrame):
     """``(preset, rows)`` per link count: rows of different presets never share a chunk."""
     if "preset" in rows:
         return list(rows.groupby("preset", sort=False))
     return [(d.preset, rows)]
 
 
-def plan_chunks(d: SweepDefinition, rows: pd.DataFrame) -> list[np.ndarray]:
+def plan_chunks(d, rows: pd.DataFrame) -> list[np.ndarray]:
     """Row positions of each chunk; a chunk never mixes presets (link counts).
 
     Each preset's rows are cut into the fewest chunks of at most ``run.chunk_size`` rows, of
