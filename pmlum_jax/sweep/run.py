@@ -17,6 +17,7 @@ are allowed). A lock file (:data:`LOCK_NAME`) keeps a second sweep out of a fold
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
@@ -397,7 +398,12 @@ def _run(d: SweepDefinition, out: Path | None, executor, scheduler, overwrite, p
 def _dask_client(scheduler):
     """A ``dask.distributed`` client of ``scheduler`` (an address; ``None``: a new
     ``LocalCluster``) and the cluster it started, or a one-line :class:`UserError` when no
-    scheduler answers there within :data:`DASK_CONNECT_TIMEOUT` (whatever answers instead)."""
+    scheduler answers there within :data:`DASK_CONNECT_TIMEOUT` (whatever answers instead).
+
+    The client is ``distributed``'s default one while it is open (``as_completed`` looks the
+    default up). The scheduler is asked who it is before the client is built: a client whose
+    connection failed would hold the interpreter's exit for twice the timeout, then print a
+    ``TimeoutError``."""
     import logging
 
     from dask.distributed import Client, LocalCluster
@@ -412,7 +418,8 @@ def _dask_client(scheduler):
     for q in quiet:
         q.setLevel(logging.CRITICAL + 1)  # a failed connect logs tracebacks of its own
     try:
-        return Client(scheduler, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False), None
+        kind = asyncio.run(_identity(scheduler)).get("type")
+        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT) if kind == "Scheduler" else None
     except Exception as e:  # OSError, TimeoutError, and whatever a foreign server's bytes raise
         msg = " ".join(str(e).split())[:200] or "no reason given"
         raise UserError(
@@ -422,6 +429,24 @@ def _dask_client(scheduler):
     finally:
         for q, level in zip(quiet, levels):
             q.setLevel(level)
+    if client is None:
+        raise UserError(f"--scheduler {scheduler}: a Dask {kind} answers there, not a scheduler")
+    return client, None
+
+
+async def _identity(address) -> dict:
+    """What the ``distributed`` server at ``address`` says it is (``type``: ``Scheduler``, ...),
+    asked with the security settings (TLS) a client would use."""
+    from distributed.comm import connect
+    from distributed.security import Security
+
+    comm = await connect(address, timeout=DASK_CONNECT_TIMEOUT, **Security().get_connection_args("client"))
+    try:
+        await comm.write({"op": "identity", "reply": True})
+        reply = await asyncio.wait_for(comm.read(), DASK_CONNECT_TIMEOUT)
+    finally:
+        comm.abort()
+    return reply if isinstance(reply, dict) else {"type": type(reply).__name__}
 
 
 def _run_dask(client, d, rows, chunks, pending, finish):
