@@ -89,3 +89,8 @@ def test_sigterm_in_a_sweep_records_the_interruption(tmp_path, monkeypatch, caps
     assert err.startswith("pmlum: terminated: 2 of 4 rows done") and err.count("\n") == 1
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["rows_done"] == 2
+    monkeypatch.setattr(run, "_write_atomic", write)
+    assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    resumed, manifest = run.load_results(tmp_path / "out")  # the same command resumed: the same rows
+    assert manifest["rows_skipped"] == 2
+    pd.testing.assert_frame_equal(resumed, run.run_sweep(str(tmp_path / "s.toml"), progress=False))

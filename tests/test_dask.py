@@ -42,8 +42,8 @@ START_S = 60  # longest wait for the scheduler and its workers to start
 
 def _spawn(tmp, name, *args):
     """A ``distributed`` command line in its own process, importing this checkout's pmlum_jax."""
-    log = open(tmp / f"{name}.log", "w")
-    return subprocess.Popen([sys.executable, "-m", *args], env=_env(), stdout=log, stderr=subprocess.STDOUT)
+    with open(tmp / f"{name}.log", "w") as log:
+        return subprocess.Popen([sys.executable, "-m", *args], env=_env(), stdout=log, stderr=subprocess.STDOUT)
 
 
 def _env():

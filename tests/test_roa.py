@@ -5,6 +5,7 @@ import json
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 import pytest
 
 from pmlum_jax import roa
@@ -96,6 +97,31 @@ def test_default_map_simulates_only_admissible_cells_and_resumes(tmp_path):
     manifest = json.loads((tmp_path / "s" / "manifest.json").read_text())
     assert manifest["rows_skipped"] == ref.sum()
     np.testing.assert_array_equal(again["final_pl_error"].to_numpy(), df["final_pl_error"].to_numpy())
+
+
+def test_an_interrupted_map_resumes_with_the_same_rows(tmp_path, monkeypatch):
+    """Ctrl-C once the first of two chunks is written: the same call resumes from the folder
+    and gives the rows of a run that was never stopped (the test above's shape: no new compile)."""
+    from pmlum_jax.sweep import run as sweep_run
+
+    q, v = np.linspace(-1.84, -1.60, 8), np.linspace(-0.1, 0.1, 5)  # 16 admissible cells
+    kw = dict(etas=[(0.5, 0.5)], dt=0.02, t_final=40.0, q_grid=q, v_grid=v, progress=False, chunk_size=8)
+    full = roa.roa_map("AAP1", **kw)
+    write = sweep_run._write_atomic
+
+    def write_then_ctrl_c(*args, **kwargs):
+        write(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_run, "_write_atomic", write_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        roa.roa_map("AAP1", out=tmp_path / "m", **kw)
+    manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["rows_done"] == 8 and manifest["chunks"] == 2
+    monkeypatch.setattr(sweep_run, "_write_atomic", write)
+    resumed = roa.roa_map("AAP1", out=tmp_path / "m", **kw)
+    assert json.loads((tmp_path / "m" / "manifest.json").read_text())["rows_skipped"] == 8
+    pd.testing.assert_frame_equal(resumed, full)
 
 
 def test_one_cycle_ratios_approach_eta_as_amplitude_vanishes(one_cycle):

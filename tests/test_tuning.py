@@ -1,6 +1,7 @@
 """Tuning: the ES estimator against finite differences of the smoothed objective, a tuned run
-beating a bad start on held-out rows, the command line's refusals, interrupt and resume, and
-tuned.toml read back by ``simulate --params`` and ``sweep --params``.
+beating a bad start on held-out rows, the command line's refusals, interrupt (Ctrl-C, SIGTERM,
+SIGKILL) and resume bit for bit, and tuned.toml read back by ``simulate --params`` and
+``sweep --params``.
 
 Every rollout here has one shape (16 rows, 100 s at dt = 0.05 s), so the file compiles once.
 """
@@ -8,6 +9,9 @@ Every rollout here has one shape (16 rows, 100 s at dt = 0.05 s), so the file co
 import json
 import os
 import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -232,12 +236,47 @@ def _sigterm():
     os.kill(os.getpid(), signal.SIGTERM)
 
 
-@pytest.mark.parametrize("interrupt, status, word", [(_ctrl_c, 130, "interrupted"), (_sigterm, 143, "terminated")])
-def test_interrupt_writes_best_so_far_and_resumes(interrupt, status, word, tiny_file, tmp_path, capsys, monkeypatch):
-    """Ctrl-C and SIGTERM alike."""
+def _tune_args(tiny_file, out) -> list[str]:
+    """A 6-iteration tuning run into ``out``, what the interrupt and resume tests run."""
     args = ["tune", str(tiny_file), "--tune", "eta2", "--iters", "6", "--train-rows", "16", "--rows", "4"]
     args += ["--pairs", "2", "--sigma", "0.3", "--check-every", "2", "--check-rows", "16", "--held-out-rows", "16"]
-    args += ["--out", str(tmp_path / "o"), "--no-progress"]
+    return args + ["--out", str(out), "--no-progress"]
+
+
+def _found(out):
+    """What a tuning run in ``out`` found: all it wrote but its wall times and its command."""
+    import pandas as pd
+
+    toml = read_toml(out / "tuned.toml")
+    toml["tuning"].pop("command", None)  # the command line, where main() was not given one
+    tables = {name: pd.read_csv(out / name) for name in ("history.csv", "checks.csv")}
+    return toml, tables, pd.read_csv(out / "comparison.csv").drop(columns="wall_s")
+
+
+def _assert_same_run(out, expected):
+    import pandas as pd
+
+    toml, tables, comparison = _found(out)
+    assert toml == expected[0]
+    for name, table in tables.items():
+        pd.testing.assert_frame_equal(table, expected[1][name], check_exact=True)
+    pd.testing.assert_frame_equal(comparison, expected[2], check_exact=True)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_file, tmp_path_factory):
+    """What the tuning run of :func:`_tune_args` finds when nothing stops it."""
+    out = tmp_path_factory.mktemp("uninterrupted") / "o"
+    assert main(_tune_args(tiny_file, out)) == 0
+    return _found(out)
+
+
+@pytest.mark.parametrize("interrupt, status, word", [(_ctrl_c, 130, "interrupted"), (_sigterm, 143, "terminated")])
+def test_interrupt_writes_best_so_far_and_resumes(
+    interrupt, status, word, tiny_file, uninterrupted, tmp_path, capsys, monkeypatch
+):
+    """Ctrl-C and SIGTERM alike; the resumed run ends bit for bit where an uninterrupted one does."""
+    args = _tune_args(tiny_file, tmp_path / "o")
     real, calls = T.Evaluator.candidates, []
 
     def flaky(self, *a, **k):
@@ -258,6 +297,45 @@ def test_interrupt_writes_best_so_far_and_resumes(interrupt, status, word, tiny_
     assert main(args) == 0
     assert len(done) == 3  # resumed at iteration 3 of 6
     assert read_toml(tmp_path / "o" / "tuned.toml")["tuning"]["status"] == "complete"
+    _assert_same_run(tmp_path / "o", uninterrupted)
+
+
+@pytest.mark.slow  # a subprocess and its compile (10-20 s); the default set resumes after Ctrl-C and SIGTERM (above)
+def test_a_killed_tuning_run_resumes_bit_for_bit(tiny_file, uninterrupted, tmp_path):
+    """SIGKILL (no clean-up at all) once an iteration's checkpoint is on disk; the same command
+    resumes from it and ends where an uninterrupted run does."""
+    out = tmp_path / "o"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pmlum_jax", *_tune_args(tiny_file, out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "checkpoint_es.pkl").exists():
+            assert proc.poll() is None, f"the run ended before its first checkpoint: {proc.communicate()[1]}"
+            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "comparison.csv").exists(), "the kill must land before the run ended"
+    assert main(_tune_args(tiny_file, out)) == 0
+    _assert_same_run(out, uninterrupted)
+
+
+def test_a_folder_of_another_tuning_run_is_refused(tiny_file, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "run.json").write_text('{"fingerprint": "another run"}')
+    monkeypatch.setattr(T, "rollout_batch", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    assert main(_tune_args(tiny_file, out)) == 2
+    err = capsys.readouterr().err
+    assert err == f"pmlum: error: {out} holds another tuning run (other file or settings); use another --out\n"
 
 
 def test_a_check_cut_short_is_run_on_resume(tiny_file, tmp_path, capsys, monkeypatch):
