@@ -5,6 +5,7 @@ chunk in flight: a lost worker costs only time. An address where no scheduler an
 line and an exit at once. The sweep is tiny (16 rows of 5 s at dt = 0.01, a chunk per 2 rows):
 the workers' start and compile dominate."""
 
+import asyncio
 import json
 import os
 import signal
@@ -104,6 +105,17 @@ def test_sweep_on_an_external_scheduler_gives_the_local_rows(cluster, local):
     from distributed.client import _get_global_client
 
     assert _get_global_client() is None  # the sweep's client is closed, and no longer the default
+
+
+def test_sweep_from_inside_a_running_event_loop(cluster, local):
+    """As in a notebook, whose event loop runs while a cell calls the sweep."""
+    address, _ = cluster
+    path, expected = local
+
+    async def cell():
+        return run_sweep(str(path), scheduler=address, progress=False)
+
+    pd.testing.assert_frame_equal(asyncio.run(cell()), expected)
 
 
 def test_sweep_survives_a_worker_killed_mid_sweep(cluster, local, tmp_path):

@@ -18,6 +18,7 @@ are allowed). A lock file (:data:`LOCK_NAME`) keeps a second sweep out of a fold
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 import math
 import os
@@ -418,7 +419,8 @@ def _dask_client(scheduler):
     for q in quiet:
         q.setLevel(logging.CRITICAL + 1)  # a failed connect logs tracebacks of its own
     try:
-        kind = asyncio.run(_identity(scheduler)).get("type")
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # its own event loop, beside any running one
+            kind = pool.submit(asyncio.run, _identity(scheduler)).result().get("type")
         client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT) if kind == "Scheduler" else None
     except Exception as e:  # OSError, TimeoutError, and whatever a foreign server's bytes raise
         msg = " ".join(str(e).split())[:200] or "no reason given"
