@@ -27,8 +27,10 @@ from ..draws import MAX_STD
 from ..errors import UserError
 from ..loop import HARDWARE, is_off
 from ..model import PRESETS, Arm
-from ..params import CONTROL, PROFILES, SCALARS, check_profile
+from ..params import SCALARS, check_profile
 from ..simulation import n_steps_for
+from .keys import ARM_FIELDS, CATEGORICAL, HW_KEYS, PARAM_KEYS, SWITCH_NAMES, hw_option
+from .rows import base_keys, build_rows, check_rows, make_base_scenario
 
 TOP_KEYS = ("name", "seed", "preset", "arm", "case", "base", "run", "axes")
 RUN_KEYS = {"dt": 0.01, "t_final": 150.0, "chunk_size": 1024, "samples": 1, "float32": False}
@@ -45,13 +47,8 @@ SCENARIO_KEYS = (
     "q0_signs",
     "vel_sign",
 )
-PARAM_KEYS = ("profile",) + tuple(p.name for p in CONTROL)  # the keys of a parameter file's [base]
-HW_KEYS = tuple(p.name for p in HARDWARE)  # the uncertainties (pmlum_jax.loop)
 BASE_KEYS = SCENARIO_KEYS + PARAM_KEYS + HW_KEYS
-CATEGORICAL = {"preset": tuple(PRESETS), "case": ("A", "B", "C"), "profile": PROFILES}
 AXIS_KINDS = ("values", "linspace", "uniform", "normal")
-ARM_FIELDS = ("m", "L", "l", "J")
-SWITCH_NAMES = tuple(p.name for p in CONTROL if p.kind == "switch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,26 +179,14 @@ class SweepDefinition:
     @functools.cached_property
     def rows(self) -> pd.DataFrame:
         """One row per trajectory (:func:`pmlum_jax.sweep.rows.build_rows`)."""
-        from .rows import build_rows
-
         return build_rows(self)
 
     def base_scenario(self, preset_name, case: str, profile: str):
         """``(scenario, dist mask)`` of one (preset, case, profile), built once."""
         key = (preset_name, case, profile)
         if key not in self._bases:
-            from .rows import make_base_scenario
-
             self._bases[key] = make_base_scenario(self, preset_name, case, profile)
         return self._bases[key]
-
-
-def hw_option(axis: str):
-    """The uncertainty an axis sets (``viscous_3`` -> ``viscous``), or None."""
-    name, _, idx = axis.rpartition("_")
-    if axis in HW_KEYS:
-        return axis
-    return name if name in HW_KEYS and idx.isdigit() and HARDWARE[HW_KEYS.index(name)].per_joint else None
 
 
 def axis_names(n: int) -> list[str]:
@@ -335,8 +320,6 @@ def load_definition(source, base=None, *, max_bytes=None) -> SweepDefinition:
             check_profile(base["profile"])
         except UserError as e:
             fail("base.profile", str(e))
-    from .rows import base_keys, check_rows
-
     sweep = SweepDefinition(**d, raw=raw)
     # Build every base once: bad base values, contradictions and unreachable targets fail here.
     for p in presets:
