@@ -716,12 +716,100 @@ def _v(v) -> str:
     return f"{v:.3g}" if isinstance(v, float) else str(v)
 
 
+HARDWARE_SWEEPS = {  # label -> sweep file: the robust profile on the ideal loop, and on the laboratory arm
+    "robust profile, ideal loop (mc_aap1_robust.toml)": "mc_aap1_robust",
+    "robust profile, laboratory arm (mc_aap1_hardware.toml)": "mc_aap1_hardware",
+}
+HARDWARE_MARK = ("<!-- hardware loop: python -m analysis.bench --hardware -->", "<!-- /hardware loop -->")
+
+
+def bench_hardware(rows: int = 1024, steps: int = 1000, rounds: int = 5) -> pd.DataFrame:
+    """The laboratory arm's loop (every uncertainty on, a 1 kHz sampled controller) against
+    the robust profile's ideal loop, ``rows`` rows of each sweep file (more draws per grid
+    point where the file has fewer), ``steps`` steps, timed in turns over ``rounds`` rounds:
+    the median rate and the median over rounds of its ratio to the ideal loop's."""
+    from pmlum_jax.sweep import read_toml
+    from pmlum_jax.sweep.rows import rows_scenario
+
+    runs = {}
+    for label, name in HARDWARE_SWEEPS.items():
+        raw = read_toml(ROOT / "sweeps" / f"{name}.toml")
+        raw["run"] = dict(raw["run"], samples=-(-rows // 4))  # four disturbance levels
+        d = load_definition(raw)
+        scn = rows_scenario(d, d.rows.iloc[:rows])[0]
+        t = time.perf_counter()
+        jax.block_until_ready(rollout_batch(scn, steps))
+        runs[label] = (scn, time.perf_counter() - t)
+    rates = {label: [] for label in runs}
+    for _ in range(rounds):
+        for label, (scn, _) in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(rollout_batch(scn, steps))
+            rates[label].append(rows * steps / (time.perf_counter() - t))
+    ideal = np.array(rates[next(iter(runs))])
+    return pd.DataFrame(
+        [
+            {
+                "loop": label,
+                "rows": rows,
+                "first call s (compile and one run)": runs[label][1],
+                "traj-steps/s (median)": float(np.median(r)),
+                "x ideal loop (median of rounds)": float(np.median(np.array(r) / ideal)),
+                "x ideal loop (range of rounds)": _range(np.array(r) / ideal),
+            }
+            for label, r in rates.items()
+        ]
+    )
+
+
+def _range(x) -> str:
+    return f"{np.min(x):.3g} - {np.max(x):.3g}"
+
+
+def hardware_section(table: pd.DataFrame) -> list[str]:
+    return [
+        HARDWARE_MARK[0],
+        "## The laboratory arm's loop",
+        "",
+        "`sweeps/mc_aap1_hardware.toml` (a 1 kHz sampled controller on encoder readings with a delay, "
+        "finite-difference velocities, torque limit, motor lag, friction on every joint, model error per "
+        "field) against the robust profile's ideal loop (`sweeps/mc_aap1_robust.toml`), the same number of "
+        "rows of each, timed in turns in one process; rates in trajectory-steps per second "
+        f"({machine_line()}, load average {os.getloadavg()[0]:.2f} at the end). With every uncertainty off "
+        "a run is the ideal loop: its lowered XLA program is the one of the code before the uncertainties "
+        "existed, text for text (paper, robust and robust with model error).",
+        "",
+        md(table),
+        "",
+        HARDWARE_MARK[1],
+    ]
+
+
+def splice_hardware(page: str, table: pd.DataFrame) -> str:
+    """``page`` with its hardware-loop section replaced (or appended)."""
+    section = "\n".join(hardware_section(table))
+    if HARDWARE_MARK[0] in page:
+        head, rest = page.split(HARDWARE_MARK[0], 1)
+        return head + section + rest.split(HARDWARE_MARK[1], 1)[1]
+    return page.rstrip("\n") + "\n\n" + section + "\n"
+
+
 def main(argv=None) -> dict:
     p = parser(__doc__)
     p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median; default 3)")
+    p.add_argument(
+        "--hardware", action="store_true", help="only the laboratory arm's loop: its section of the page, rewritten"
+    )
     a = p.parse_args(argv)
     out = out_dir(a)
     (out / NAME).mkdir(exist_ok=True)
+    if a.hardware:
+        table = bench_hardware(*((64, 100, 1) if a.quick else (1024, 1000, 2 * a.repeats + 1)))
+        table.to_csv(out / NAME / "hardware.csv", index=False)
+        page = out / f"{NAME}.md"
+        page.write_text(splice_hardware(page.read_text() if page.exists() else "# Performance\n", table))
+        print(md(table))
+        return {"hardware": table}
     clock = Timer()
     c = cpu()
     load0 = os.getloadavg()[0]
@@ -865,7 +953,9 @@ def main(argv=None) -> dict:
     lines += [""] + notes + ["", f"Table as CSV: [performance/bench.csv]({NAME}/bench.csv).", ""]
     lines += [NOTES.read_text().rstrip("\n")]  # hand-written, kept beside the generated tables
     lines += footer("bench", a.quick, clock())
-    (out / f"{NAME}.md").write_text("\n".join(lines))
+    hardware = bench_hardware(*((64, 100, 1) if a.quick else (1024, 1000, 2 * a.repeats + 1)))
+    hardware.to_csv(out / NAME / "hardware.csv", index=False)
+    (out / f"{NAME}.md").write_text(splice_hardware("\n".join(lines), hardware))
     print("\n".join(lines))
     return dict(table=df, extra=extra, cpu=c, page=out / f"{NAME}.md", machine=machine_line(c))
 

@@ -267,3 +267,13 @@ def test_every_robustness_criterion_is_a_valid_sweep():
         assert len(load_definition(robustness.definition(c, "tuned", quick=False)).rows) == 200 * len(c.levels)
     assert len(load_definition(robustness.scale_definition(quick=False)).rows) == 200 * 9
     assert len(load_definition(robustness.hardware_definition("robust", quick=False)).rows) == 200
+
+
+def test_the_hardware_section_of_the_performance_page_is_replaced_in_place():
+    from analysis.bench import HARDWARE_MARK, splice_hardware
+
+    t1, t2 = pd.DataFrame({"loop": ["a"], "x": [1.0]}), pd.DataFrame({"loop": ["b"], "x": [2.0]})
+    page = splice_hardware("# Performance\n\nbody\n", t1)
+    assert page.startswith("# Performance\n\nbody\n") and HARDWARE_MARK[0] in page and "| a " in page
+    again = splice_hardware(page + "\ntail\n", t2)
+    assert again.count(HARDWARE_MARK[0]) == 1 and "| b " in again and "| a " not in again and again.endswith("tail\n")
