@@ -26,7 +26,18 @@ file's dt and horizon), no stand-in. Each row scores (:func:`row_scores`, lower 
 so converge-and-hold comes first (a failure costs at least ``w_fail`` = 3, three times the
 slowest success), then ``t_converged``; torque above the user's bound ``tau_max`` [N m] costs
 in proportion (default bound: the starting point's p95 of ``max_abs_tau`` on the validation
-rows). The objective is the mean score over rows.
+rows). A candidate's objective on its rows (:class:`Risk`, ``--objective``) is the mean score
+(``mean``, the default), the mean of the worst ``ceil(alpha n)`` scores (``cvar:ALPHA``, the
+conditional value at risk of EPOpt, Rajeswaran et al. 2017) or the largest per-level mean over
+the levels of a grid axis (``worst:AXIS``). Every method only ranks candidates by it (ES's
+gradient estimate is of its Gaussian smoothing), so any of them serves every method.
+
+Risk and distribution shift (:func:`conditions`). The training rows may come from another
+sweep file (``--train-file``) or from the file with random axes drawn wider (``--widen``);
+validation and held-out rows stay the file's. Every run also judges the defaults and each
+result on shifted rows (``--shift``, ``--shift-file``; by default :func:`default_shift`), side
+by side with the held-out rows (:func:`ood_table`), and estimates each result's simulation
+optimization bias (Muratore et al., SPOTA, 2018; :func:`bias_table`).
 
 The estimator. The score is piecewise constant or jumps across events (the switch, cycle
 starts, the hold), so the pathwise derivative of the rollout says nothing useful. The tuner
@@ -214,14 +225,25 @@ def make_space(d, names, ranges=None, pool=None) -> Space:
     return Space(tuple(knobs))
 
 
-def parse_range(text: str):
-    """``'eta1=0.3:0.9'`` -> ``('eta1', (0.3, 0.9))``."""
+def parse_range(text: str, flag: str = "--range", example: str = "eta1=0.3:0.9"):
+    """``'eta1=0.3:0.9'`` -> ``('eta1', (0.3, 0.9))``; a refusal names ``flag``."""
     try:
         name, rest = text.split("=", 1)
         lo, hi = rest.split(":")
         return name.strip(), (float(lo), float(hi))
     except ValueError:
-        raise UserError(f"'--range' takes NAME=LO:HI, e.g. eta1=0.3:0.9, got {text!r}") from None
+        raise UserError(f"'{flag}' takes NAME=LO:HI, e.g. {example}, got {text!r}") from None
+
+
+def parse_ranges(texts, flag: str = "--range", example: str = "eta1=0.3:0.9") -> dict:
+    """``{name: (lo, hi)}`` of repeated ``flag`` values (:func:`parse_range`), each name once."""
+    out = {}
+    for text in texts or ():
+        name, r = parse_range(text, flag, example)
+        if name in out:
+            raise UserError(f"'{flag}' names {name} twice")
+        out[name] = r
+    return out
 
 
 # --- the conditions ------------------------------------------------------------------------
@@ -232,6 +254,120 @@ def reseeded(d, seed: int, n_rows: int):
     n_grid = max(1, len(d.rows) // d.run.samples)
     samples = -(-int(n_rows) // n_grid)
     return dataclasses.replace(d, seed=int(seed), run=dataclasses.replace(d.run, samples=samples), _bases={})
+
+
+def accepted_bounds(axis: str):
+    """``(lo, hi, lo_open, hi_open, words)``: the values sweep axis ``axis`` accepts (its
+    declaration's range; a relative model error > -1; else any finite value)."""
+    from .loop import BY_NAME as HW_BY_NAME
+    from .sweep.definition import hw_option
+
+    param = axis[0] if axis[:2] in ("P_", "D_") and axis[2:].isdigit() else axis
+    p = BY_NAME.get(param) or HW_BY_NAME.get(hw_option(axis) or "")
+    if p is not None and p.kind != "switch":
+        lo, hi = -math.inf if p.lo is None else float(p.lo), math.inf if p.hi is None else float(p.hi)
+        return lo, hi, p.lo_open, p.hi_open, p.accepted()
+    if axis.startswith("model_error"):
+        return -1.0, math.inf, True, False, "> -1"
+    if axis == "dist_t0":
+        return 0.0, math.inf, False, False, ">= 0"
+    return -math.inf, math.inf, False, False, "finite"
+
+
+def _replaced(d, axes: dict, source: str):
+    """Definition ``d`` with the axes ``axes`` (tables of :meth:`Axis.to_dict`) in place of its
+    own, named ``source`` (in its messages too), validated as a file is."""
+    from .sweep import load_definition
+
+    raw = d.to_dict()
+    raw.update(source=source, axes={**raw["axes"], **axes})
+    return load_definition(raw)
+
+
+def _axis_text(ax: dict) -> str:
+    if ax["kind"] == "uniform":
+        return f"uniform in [{ax['low']:.6g}, {ax['high']:.6g})"
+    return f"normal (mean {ax['mean']:.6g}, std {ax['std']:.6g}) in [{ax['low']:.6g}, {ax['high']:.6g}]"
+
+
+def ranged(d, ranges: dict, flag: str):
+    """``d`` with each random axis of ``ranges`` (``{axis: (lo, hi)}``) drawn uniform in
+    ``[lo, hi)`` instead (a normal axis too); the refusals name ``flag``."""
+    axes = {}
+    for axis, (lo, hi) in ranges.items():
+        if axis not in d.random_axes:
+            raise UserError(
+                f"'{flag}' {axis}: not a random axis of {d.source}; its random axes: {', '.join(d.random_axes)}"
+            )
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise UserError(f"'{flag}' {axis}={lo:g}:{hi:g}: needs finite LO < HI")
+        a_lo, a_hi, lo_open, hi_open, words = accepted_bounds(axis)
+        if lo < a_lo or (lo_open and lo == a_lo) or hi > a_hi or (hi_open and hi == a_hi):
+            raise UserError(f"'{flag}' {axis}={lo:g}:{hi:g}: outside the values {axis} accepts ({words})")
+        axes[axis] = dict(kind="uniform", low=float(lo), high=float(hi))
+    text = ", ".join(f"{a} {_axis_text(ax)}" for a, ax in axes.items())
+    try:
+        return _replaced(d, axes, f"{d.source} with {flag} {text}")
+    except UserError as e:
+        raise UserError(f"'{flag}' {text}: {e}") from None
+
+
+def default_shift(d) -> dict:
+    """The default shift of ``d``: each random axis at twice its half-width around its centre
+    (uniform: ``[c - 2 h, c + 2 h]``; normal: twice its std and its bounds' distances from the
+    mean), clipped to the values the axis accepts (:func:`accepted_bounds`). Returns the axes'
+    tables (:meth:`Axis.to_dict`)."""
+    out = {}
+    for name in d.random_axes:
+        ax = d.axes[name]
+        c = (ax.low + ax.high) / 2 if ax.kind == "uniform" else ax.mean
+        a_lo, a_hi, lo_open, hi_open, _ = accepted_bounds(name)
+        lo, hi = (float(f"{x:.12g}") for x in (c - 2 * (c - ax.low), c + 2 * (ax.high - c)))  # 0.6, not 0.59999..
+        lo = max(lo, np.nextafter(a_lo, math.inf) if lo_open else a_lo)
+        hi = min(hi, np.nextafter(a_hi, -math.inf) if hi_open else a_hi)
+        if ax.kind == "uniform":
+            out[name] = dict(kind="uniform", low=float(lo), high=float(hi))
+        else:
+            out[name] = dict(kind="normal", mean=ax.mean, std=2 * ax.std, low=float(lo), high=float(hi))
+    return out
+
+
+def _same_run(other, d, flag: str):
+    """``other`` (a definition) when its rows run ``d``'s step and horizon, else a refusal."""
+    if (other.run.dt, other.run.t_final) != (d.run.dt, d.run.t_final):
+        raise UserError(
+            f"'{flag}' {other.source}: runs dt = {other.run.dt:g} s, t_final = {other.run.t_final:g} s; "
+            f"{d.source} runs dt = {d.run.dt:g} s, t_final = {d.run.t_final:g} s: use the same [run] dt and t_final"
+        )
+    return other
+
+
+def conditions(d, names, ranges=None, objective: str = "mean", train=None, widen=None, shift=None, shift_file=None):
+    """The run's :class:`Risk` and the definitions of its training and shifted rows, checked
+    (one-line refusals naming the flag): training rows from ``train`` (a sweep file; default
+    ``d``) with the random axes of ``widen`` (``{axis: (lo, hi)}``) replaced; shifted rows from
+    ``shift_file`` (default ``d``) with the axes of ``shift`` replaced, or, with neither,
+    :func:`default_shift` of ``d``. The tuned ``names`` (with ``ranges``) must be tunable on
+    each (:func:`make_space`). Returns ``(risk, train_d, shift_d)``."""
+    from .sweep import load_definition
+
+    train_d = d if train is None else _same_run(load_definition(train), d, "--train-file")
+    if widen:
+        train_d = ranged(train_d, widen, "--widen")
+    shift_d = d if shift_file is None else _same_run(load_definition(shift_file), d, "--shift-file")
+    if shift:
+        shift_d = ranged(shift_d, shift, "--shift")
+    elif shift_file is None:
+        axes = default_shift(d)
+        text = ", ".join(f"{a} {_axis_text(ax)}" for a, ax in axes.items())
+        try:
+            shift_d = _replaced(d, axes, f"{d.source} shifted (twice each random axis's half-width): {text}")
+        except UserError as e:
+            raise UserError(f"the default shift ({text}) gives invalid rows: {e}; name one with --shift") from None
+    for other in (train_d, shift_d):
+        if other is not d:
+            make_space(other, names, ranges, Pool.draw(other, 1, other.seed + 1))
+    return parse_objective(objective, d, *([train_d] if train_d is not d else [])), train_d, shift_d
 
 
 @dataclasses.dataclass
@@ -257,19 +393,97 @@ class Pool:
     def __len__(self) -> int:
         return len(self.rows)
 
+    def levels(self, axis: str) -> np.ndarray:
+        """Each row's level of grid axis ``axis``, as integer codes."""
+        return pd.factorize(self.rows[axis])[0]
+
+
+def draw_pools(d, train_d, shift_d, s, held_out_rows: int) -> dict:
+    """The rows of a tuning run (:class:`Pool`): ``train`` from ``train_d`` (seed + 1),
+    ``valid`` and ``held`` from ``d`` (+ 2, + 3), ``shifted`` from ``shift_d`` (+ 4), and
+    ``fresh``, rows of the training distribution no method saw: ``held`` when ``train_d`` is
+    ``d``, else drawn from ``train_d`` (+ 5)."""
+    pools = dict(
+        train=Pool.draw(train_d, s.train_rows, train_d.seed + 1),
+        valid=Pool.draw(d, s.check_rows, d.seed + 2),
+        held=Pool.draw(d, held_out_rows, d.seed + 3),
+        shifted=Pool.draw(shift_d, held_out_rows, shift_d.seed + 4),
+    )
+    pools["fresh"] = pools["held"] if train_d is d else Pool.draw(train_d, held_out_rows, train_d.seed + 5)
+    return pools
+
 
 # --- the objective -------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
+class Risk:
+    """How the row scores of one candidate become its objective (lower is better): ``mean``;
+    ``cvar`` at ``alpha``, the mean of the worst ``ceil(alpha n)`` of its ``n`` scores; ``worst``
+    level of grid axis ``axis``, the largest of the per-level mean scores."""
+
+    kind: str = "mean"
+    alpha: float = 1.0
+    axis: str | None = None
+
+    def __str__(self) -> str:
+        return {"mean": "mean", "cvar": f"cvar:{self.alpha:g}", "worst": f"worst:{self.axis}"}[self.kind]
+
+    def __call__(self, scores, levels=None):
+        """The objective of scores ``(..., n)`` (one value per row of the last axis), shape
+        ``(...)``; ``levels`` (n,): each row's level of ``axis`` (any labels), for ``worst``."""
+        s = np.asarray(scores, float)
+        if self.kind == "mean":
+            return s.mean(axis=-1)
+        if self.kind == "cvar":
+            k = max(1, math.ceil(round(self.alpha * s.shape[-1], 9)))  # 0.1 * 30 is 3.0000000000000004
+            return np.sort(s, axis=-1)[..., -k:].mean(axis=-1)
+        levels = np.asarray(levels)
+        return np.max([s[..., levels == v].mean(axis=-1) for v in np.unique(levels)], axis=0)
+
+
+def parse_objective(text: str, *definitions) -> Risk:
+    """``mean``, ``cvar:ALPHA`` (0 < ALPHA <= 1) or ``worst:AXIS``, AXIS a grid axis of every one
+    of ``definitions`` (the judged sweep first, then the training one, if another)."""
+    grid = [a for a, ax in definitions[0].axes.items() if ax.kind == "grid"]
+    accepted = "mean, cvar:ALPHA (0 < ALPHA <= 1), worst:AXIS (AXIS a grid axis of the sweep file: " + (
+        f"{', '.join(grid)})" if grid else "it has none)"
+    )
+    kind, _, arg = str(text).partition(":")
+    if kind == "mean" and not arg:
+        return Risk()
+    if kind == "cvar":
+        try:
+            alpha = float(arg)
+        except ValueError:
+            alpha = math.nan
+        if 0 < alpha <= 1:
+            return Risk("cvar", alpha)
+    if kind == "worst":
+        for d in definitions:
+            if d.axes.get(arg) is None or d.axes[arg].kind != "grid":
+                raise UserError(f"'--objective' {text}: {arg!r} is not a grid axis of {d.source}; accepted: {accepted}")
+        return Risk("worst", axis=arg)
+    raise UserError(f"'--objective' must be one of {accepted}, got {text!r}")
+
+
+@dataclasses.dataclass(frozen=True)
 class Objective:
     """Per-row score settings (see the module docstring): horizon ``t_final`` [s], torque
-    bound ``tau_max`` [N m] and its weight ``w_tau``, the cost ``w_fail`` of a failure."""
+    bound ``tau_max`` [N m] and its weight ``w_tau``, the cost ``w_fail`` of a failure; and
+    ``risk``, how a candidate's row scores become its objective."""
 
     t_final: float
     tau_max: float | None
     w_tau: float = 1.0
     w_fail: float = 3.0
+    risk: Risk = Risk()
+
+    def of(self, met: dict, pool: Pool, idx=None):
+        """The objective of metrics ``met`` of rows ``idx`` of ``pool`` (all rows if None);
+        ``met``'s arrays may have a leading candidate axis: ``(C, len(idx))``."""
+        levels = None if self.risk.axis is None else pool.levels(self.risk.axis)
+        return self.risk(row_scores(met, self), levels if idx is None or levels is None else levels[idx])
 
 
 def row_scores(met: dict, obj: Objective) -> np.ndarray:
@@ -330,12 +544,12 @@ class Evaluator:
         return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
 
     def candidates(self, pool: Pool, idx, Z, obj: Objective) -> np.ndarray:
-        """Mean score of each candidate ``Z[c]`` (normalised points) over the same rows ``idx``
+        """Objective of each candidate ``Z[c]`` (normalised points) on the same rows ``idx``
         (common random numbers); one batch when ``len(Z) * len(idx) == batch``."""
         Z = np.atleast_2d(Z)
         X = np.repeat(self.space.x(Z), len(idx), axis=0)
         met = self.run(pool, np.tile(idx, len(Z)), X)
-        return row_scores(met, obj).reshape(len(Z), len(idx)).mean(axis=1)
+        return obj.of({k: a.reshape(len(Z), len(idx), *a.shape[1:]) for k, a in met.items()}, pool, idx)
 
 
 # --- the estimator and the methods ---------------------------------------------------------
@@ -544,7 +758,7 @@ def run_method(
         if obj.tau_max is None:
             obj = dataclasses.replace(obj, tau_max=float(np.quantile(met["max_abs_tau"], 0.95)))
         trace.tau_max = obj.tau_max
-        f = float(row_scores(met, obj).mean())
+        f = float(obj.of(met, valid))
         trace.checks.append((it, f, np.array(z)))
         if f < trace.best_f:
             trace.best_f, trace.best_z = f, np.array(z)
@@ -645,21 +859,108 @@ def summary(met: dict, ref: dict | None = None) -> dict:
     return out
 
 
+def run_at(ev: Evaluator, pool: Pool, z) -> dict:
+    """Metrics of every row of ``pool`` at point ``z`` with the values of :meth:`Space.values`
+    (those ``tuned.toml`` holds); ``z`` None: the rows' own parameters, i.e. the defaults."""
+    X = None if z is None else np.repeat([list(ev.space.values(z).values())], len(pool), axis=0)
+    return ev.run(pool, np.arange(len(pool)), X)
+
+
 def compare(ev: Evaluator, held: Pool, settings: dict) -> tuple[pd.DataFrame, dict]:
-    """Each setting (``{label: z or None}``, None: the rows' own parameters, i.e. the
-    defaults, which must come first) on every held-out row, with the values of
-    :meth:`Space.values` (those ``tuned.toml`` holds); returns the table and the metrics."""
+    """Each setting (``{label: z or None}``, :func:`run_at`; the defaults, None, first) on
+    every row of ``held``; returns the table and the metrics."""
     mets, rows = {}, []
     ref = None
     for label, z in settings.items():
-        X = None if z is None else np.repeat([list(ev.space.values(z).values())], len(held), axis=0)
-        mets[label] = met = ev.run(held, np.arange(len(held)), X)
+        mets[label] = met = run_at(ev, held, z)
         rows.append(dict(setting=label, **summary(met, ref)))
         ref = met if ref is None else ref
     return pd.DataFrame(rows), mets
 
 
+def _objective(obj: Objective, met: dict, pool: Pool) -> float:
+    """``obj`` on every row of ``pool``; NaN where the rows lack the grid axis of a ``worst`` objective."""
+    return math.nan if obj.risk.axis not in (None, *pool.rows.columns) else float(obj.of(met, pool))
+
+
+def ood_table(ev: Evaluator, obj: Objective, pools: dict, settings: dict, held: tuple) -> pd.DataFrame:
+    """Each setting on the held-out rows (``held``: :func:`compare`'s table and metrics there)
+    and on the shifted rows, side by side: success (Wilson 95 % interval) and objective on
+    both, and on the shifted rows the exact McNemar test against the defaults."""
+    table, mets = held
+    s_table, s_mets = compare(ev, pools["shifted"], settings)
+    out = pd.DataFrame(dict(setting=table["setting"]))
+    for where, tab, m, pool in (("held", table, mets, pools["held"]), ("shifted", s_table, s_mets, pools["shifted"])):
+        for col in ("n", "success", "ci_lo", "ci_hi"):
+            out[f"{where}_{col}"] = tab[col].to_numpy()
+        out[f"{where}_objective"] = [_objective(obj, m[label], pool) for label in settings]
+    for col in ("only_this", "only_defaults", "mcnemar_p", "statuses"):
+        out[f"shifted_{col}"] = s_table[col].to_numpy()
+    return out
+
+
+def bias_table(ev: Evaluator, obj: Objective, pools: dict, traces: list, fresh_mets: dict, n_boot: int = 1000):
+    """The simulation optimization bias (Muratore et al., SPOTA) of each method's result: its
+    objective on fresh rows of its training distribution (``pools["fresh"]``; their metrics in
+    ``fresh_mets`` where already run) minus that on its own training rows (> 0: it looks better
+    on the rows it was tuned on than it is), with a percentile bootstrap 95 % interval
+    (``n_boot`` resamples of both row sets, seed 0)."""
+    train, fresh = pools["train"], pools["fresh"]
+    levels = [None if obj.risk.axis is None else p.levels(obj.risk.axis) for p in (train, fresh)]
+    rng = np.random.default_rng(0)
+    rows = []
+    for tr in traces:
+        scores = [
+            row_scores(run_at(ev, train, tr.best_z), obj),
+            row_scores(fresh_mets.get(tr.method) or run_at(ev, fresh, tr.best_z), obj),
+        ]
+        j_train, j_fresh = (float(obj.risk(sc, lv)) for sc, lv in zip(scores, levels))
+        boot = []
+        for _ in range(n_boot):
+            j = []
+            for sc, lv in zip(scores, levels):
+                i = rng.integers(0, len(sc), len(sc))
+                j.append(obj.risk(sc[i], None if lv is None else lv[i]))
+            boot.append(j[1] - j[0])
+        lo, hi = np.quantile(boot, [0.025, 0.975])
+        rows.append(
+            dict(
+                method=tr.method,
+                objective=str(obj.risk),
+                train_rows=len(train),
+                fresh_rows=len(fresh),
+                train_objective=j_train,
+                fresh_objective=j_fresh,
+                bias=j_fresh - j_train,
+                bias_ci_lo=float(lo),
+                bias_ci_hi=float(hi),
+            )
+        )
+    return pd.DataFrame(rows)
+
+
 # --- output --------------------------------------------------------------------------------
+
+
+def ood_text(pools: dict, ood: pd.DataFrame, bias: pd.DataFrame) -> str:
+    """``ood.md`` (and what ``pmlum tune`` prints): where the held-out and shifted rows come
+    from, :func:`ood_table` and :func:`bias_table`."""
+    held, shifted, train, fresh = (pools[k] for k in ("held", "shifted", "train", "fresh"))
+    return "\n".join(
+        [
+            f"Held-out rows: {len(held)} of {held.definition.source}; shifted rows: {len(shifted)} of "
+            f"{shifted.definition.source}. Success (Wilson 95 % interval) and objective ({bias['objective'][0]}, "
+            "lower is better) on each; on the shifted rows, rows gained and lost against the defaults (exact McNemar).",
+            "",
+            ood.to_markdown(index=False, floatfmt=".4g"),
+            "",
+            f"Simulation optimization bias (SPOTA): each result's objective on {len(fresh)} fresh rows of its "
+            f"training distribution ({train.definition.source}) minus that on its {len(train)} training rows "
+            "(> 0: it looks better on the rows it was tuned on than it is; bootstrap 95 % interval).",
+            "",
+            bias.to_markdown(index=False, floatfmt=".4g"),
+        ]
+    )
 
 
 def base_values(space: Space, z, pool: Pool) -> dict:
@@ -822,19 +1123,29 @@ def tune(
     tau_max: float | None = None,
     w_tau: float = 1.0,
     w_fail: float = 3.0,
+    objective: str = "mean",
+    train=None,
+    widen=None,
+    shift=None,
+    shift_file=None,
     out=None,
     progress: bool = True,
     command: str = "",
 ) -> dict:
-    """Tune ``names`` on sweep ``definition`` with ``methods`` and compare on held-out rows.
+    """Tune ``names`` on sweep ``definition`` with ``methods`` and compare on held-out rows,
+    in distribution and shifted.
 
-    Returns ``dict(space, traces, table, metrics, values, chosen, paths)``. With ``out``: writes
-    ``tuned.toml`` (the result of the method with the lowest validation objective, ``chosen``;
-    its ``[tuning]`` table names it), ``tuned_<method>.toml`` for each,
-    ``comparison.csv``/``.md``, ``history.csv``, ``checks.csv``, ``progress.png`` and a
-    checkpoint per method (a second call with the same arguments resumes from it); a folder
-    another tuning run is writing to is refused at once (:data:`LOCK_NAME`). Ctrl-C
-    writes the best parameters so far to ``tuned.toml``, marked interrupted, and re-raises.
+    ``objective``: ``mean``, ``cvar:ALPHA`` or ``worst:AXIS`` (:func:`parse_objective`);
+    ``train``, ``widen``, ``shift``, ``shift_file``: the training and shifted rows
+    (:func:`conditions`). Returns ``dict(space, traces, table, ood, bias, metrics, values,
+    chosen, paths, ...)``. With ``out``: writes ``tuned.toml`` (the result of the method with
+    the lowest validation objective, ``chosen``; its ``[tuning]`` table names it),
+    ``tuned_<method>.toml`` for each, ``comparison.csv``/``.md``, ``ood.csv``/``.md`` (held-out
+    and shifted rows side by side, and the bias estimate), ``bias.csv``, ``history.csv``,
+    ``checks.csv``, ``progress.png`` and a checkpoint per method (a second call with the same
+    arguments resumes from it); a folder another tuning run is writing to is refused at once
+    (:data:`LOCK_NAME`). Ctrl-C writes the best parameters so far to ``tuned.toml``, marked
+    interrupted, and re-raises.
     """
     from .sweep import load_definition
 
@@ -852,12 +1163,13 @@ def tune(
     for m in methods:
         if m not in METHODS:
             raise UserError(f"'--method' must be one of {', '.join(METHODS + ('all',))}, got {m!r}")
-    train = Pool.draw(d, s.train_rows, d.seed + 1)
-    space = make_space(d, names, ranges, train)
-    valid, held = Pool.draw(d, s.check_rows, d.seed + 2), Pool.draw(d, held_out_rows, d.seed + 3)
-    pools = dict(train=train, valid=valid, held=held)
+    risk, train_d, shift_d = conditions(d, names, ranges, objective, train, widen, shift, shift_file)
+    pools = draw_pools(d, train_d, shift_d, s, held_out_rows)
+    space = make_space(d, names, ranges, pools["train"] if train_d is d else pools["valid"])
     ev = Evaluator(space, s.batch, d.run.n_steps)
-    key = run_key(d, space, s, held_out_rows=held_out_rows, tau_max=tau_max, w_tau=w_tau, w_fail=w_fail)
+    more = {} if risk.kind == "mean" else dict(objective=str(risk))  # a mean run keeps its fingerprint
+    more.update({} if train_d is d else dict(training=train_d.hash))
+    key = run_key(d, space, s, held_out_rows=held_out_rows, tau_max=tau_max, w_tau=w_tau, w_fail=w_fail, **more)
     fp = fingerprint(key)
     if out is not None:
         out = Path(out)
@@ -868,8 +1180,12 @@ def tune(
             stamp = out / "run.json"
             if stamp.exists() and _stamp_fingerprint(stamp) != fp:
                 raise UserError(f"{out} holds another tuning run (other file or settings); use another --out")
-            stamp.write_text(json.dumps(dict(fingerprint=fp, command=command, **key), indent=2, default=str) + "\n")
-        return _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, progress, command)
+            judged = dict(shift=dict(source=shift_d.source, hash=shift_d.hash))  # not in the fingerprint: judged after
+            stamp.write_text(
+                json.dumps(dict(fingerprint=fp, command=command, **key, **judged), indent=2, default=str) + "\n"
+            )
+        obj = Objective(d.run.t_final, tau_max, w_tau, w_fail, risk)
+        return _tune_run(d, space, pools, ev, s, methods, obj, out, progress, command)
 
 
 def best(traces: list) -> Trace:
@@ -886,8 +1202,9 @@ def _stamp_fingerprint(stamp: Path) -> str | None:
         raise UserError(f"{stamp} is not valid JSON ({e}); use another --out") from None
 
 
-def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, progress, command) -> dict:
-    """:func:`tune` once its inputs are checked (and ``out``, if any, is locked)."""
+def _tune_run(d, space, pools, ev, s, methods, obj, out, progress, command) -> dict:
+    """:func:`tune` once its inputs are checked (and ``out``, if any, is locked); ``obj``'s
+    ``tau_max`` None: the first method measures it, the others use it."""
     train, valid, held = pools["train"], pools["valid"], pools["held"]
     profile = d.base.get("profile", "paper")
 
@@ -901,6 +1218,8 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
             iterations=trace.iterations,
             rollouts=trace.rollouts,
             tau_max=trace.tau_max,
+            objective=str(obj.risk),
+            training=None if train.definition.source == d.source else train.definition.source,
             validation_objective=trace.best_f if math.isfinite(trace.best_f) else None,
             command=command or None,
         )
@@ -918,12 +1237,13 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
                 chosen = (best(traces).method, best(traces), "complete") if traces else (m, trace, "interrupted")
                 write_toml(*chosen, out / "tuned.toml")
 
-        bound = tau_max if tau_max is not None or not traces else traces[0].tau_max
-        obj = Objective(d.run.t_final, bound, w_tau, w_fail)
         tr = run_method(m, space, train, valid, ev, obj, s, checkpoint=ckpt, progress=progress, on_interrupt=stop)
+        obj = dataclasses.replace(obj, tau_max=traces[0].tau_max if traces else tr.tau_max)
         traces.append(tr)
     settings_z = {"defaults": None} | {tr.method: tr.best_z for tr in traces}
     table, mets = compare(ev, held, settings_z)
+    ood = ood_table(ev, obj, pools, settings_z, (table, mets))
+    bias = bias_table(ev, obj, pools, traces, mets if pools["fresh"] is held else {})
     table.insert(1, "rollouts", [0] + [tr.rollouts for tr in traces])
     table.insert(2, "wall_s", [math.nan] + [tr.seconds for tr in traces])
     values = {tr.method: base_values(space, tr.best_z, train) for tr in traces}
@@ -935,6 +1255,9 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
         write_toml(chosen.method, chosen, "complete", out / "tuned.toml")
         table.to_csv(out / "comparison.csv", index=False)
         (out / "comparison.md").write_text(table.to_markdown(index=False, floatfmt=".4g") + "\n")
+        ood.to_csv(out / "ood.csv", index=False)
+        bias.to_csv(out / "bias.csv", index=False)
+        (out / "ood.md").write_text(ood_text(pools, ood, bias) + "\n")
         history = pd.concat([history_frame(space, tr) for tr in traces])
         checks = pd.concat([checks_frame(space, tr) for tr in traces])
         history.to_csv(out / "history.csv", index=False)
@@ -949,6 +1272,8 @@ def _tune_run(d, space, pools, ev, s, methods, tau_max, w_tau, w_fail, out, prog
         space=space,
         traces=traces,
         table=table,
+        ood=ood,
+        bias=bias,
         metrics=mets,
         values=values,
         chosen=chosen.method,

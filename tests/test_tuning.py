@@ -268,6 +268,18 @@ def test_tuned_toml_round_trips_through_sweep_and_simulate(tuned, tiny_file, tmp
         (["--tune", "eta1", "--tau-max", "0"], "'--tau-max' must be a finite torque > 0"),
         (["--tune", "eta1", "--tau-max", "-2"], "'--tau-max' must be a finite torque > 0"),
         (["--tune", "eta1", "--range", "eta1"], "NAME=LO:HI"),
+        (["--tune", "eta1", "--range", "eta1=0.2:0.8", "--range", "eta1=0.3:0.9"], "'--range' names eta1 twice"),
+        (["--tune", "eta2", "--objective", "median"], "'--objective' must be one of mean, cvar:ALPHA (0 < ALPHA"),
+        (["--tune", "eta2", "--objective", "cvar:0"], "'--objective' must be one of mean, cvar:ALPHA (0 < ALPHA"),
+        (["--tune", "eta2", "--objective", "cvar:1.5"], "got 'cvar:1.5'"),
+        (["--tune", "eta2", "--objective", "cvar:x"], "got 'cvar:x'"),
+        (["--tune", "eta2", "--objective", "worst:q0_3"], "'q0_3' is not a grid axis of"),
+        (["--tune", "eta2", "--widen", "eta1=0.1:0.2"], "'--widen' eta1: not a random axis of"),
+        (["--tune", "eta2", "--widen", "q0_3=0.9:0.7"], "'--widen' q0_3=0.9:0.7: needs finite LO < HI"),
+        (["--tune", "eta2", "--widen", "q0_3"], "'--widen' takes NAME=LO:HI"),
+        (["--tune", "eta2", "--widen", "q0_3=0.6:1", "--widen", "q0_3=0.5:1"], "'--widen' names q0_3 twice"),
+        (["--tune", "eta2", "--shift", "q0_3=nan:1"], "'--shift' q0_3=nan:1: needs finite LO < HI"),
+        (["--tune", "eta2", "--shift", "dist=0:1"], "'--shift' dist: not a random axis of"),
     ],
 )
 def test_cli_refusals(args, msg, tiny_file, tmp_path, capsys, monkeypatch):
@@ -357,3 +369,198 @@ def test_a_check_cut_short_is_run_on_resume(tiny_file, tmp_path, capsys, monkeyp
     assert main(args) == 0
     checks = pd.read_csv(tmp_path / "o" / "checks.csv")
     assert list(checks["iteration"]) == [0, 2, 4]
+
+
+# --- risk-aware tuning: objectives, training and shifted rows, the bias estimate -----------------
+
+
+def test_cvar_and_worst_level_of_known_scores():
+    """CVaR: the mean of the worst ceil(alpha n) scores (0.1 x 30 is 3 rows, not 4); worst: the
+    largest per-level mean; both per candidate along the last axis."""
+    s = np.arange(1.0, 11.0)
+    assert T.Risk("cvar", 0.2)(s) == 9.5  # 9 and 10
+    assert T.Risk("cvar", 0.25)(s) == 9.0  # ceil(2.5) = 3 rows: 8, 9, 10
+    assert T.Risk("cvar", 0.01)(s) == 10.0  # at least one row
+    assert T.Risk("cvar", 1.0)(s) == T.Risk()(s) == 5.5
+    assert T.Risk("cvar", 0.1)(np.arange(30.0)) == 28.0  # 27, 28, 29
+    np.testing.assert_array_equal(T.Risk("cvar", 0.5)(np.array([[4.0, 1, 3, 2], [0, 0, 8, 0]])), [3.5, 4.0])
+    scores, levels = np.array([[1.0, 5, 3, 10, 0], [2, 2, 2, 2, 9]]), np.array(["a", "b", "a", "c", "c"])
+    np.testing.assert_array_equal(T.Risk("worst", axis="dist")(scores, levels), [5.0, 5.5])  # b: 5; c: (2 + 9) / 2
+    assert str(T.Risk("cvar", 0.2)) == "cvar:0.2" and str(T.Risk("worst", axis="dist")) == "worst:dist"
+
+
+def test_es_gradient_of_a_cvar_fitness_matches_finite_differences():
+    """The ES estimate with each candidate's fitness the CVaR over fixed rows (the worst half of
+    four rows of steps and bowls) converges to the central differences of the smoothed CVaR
+    ``E_eps CVaR(z + s eps)`` (computed on one large sample of eps: common random numbers)."""
+    sigma, z, c = 0.2, np.array([0.25, -0.1]), np.array([-0.3, 0.0, 0.2, 0.4])
+    cvar = T.Risk("cvar", 0.5)
+
+    def f(Z):  # (P, 2) points -> (P,) CVaR over the four rows
+        rows = (Z[:, :1] > c) + (Z[:, :1] - c) ** 2 + 2.0 * (Z[:, 1:] > -0.2) * c**2
+        return cvar(rows)
+
+    ref = np.random.default_rng(1).standard_normal((400_000, 2))
+    h = 0.01
+    fd = np.array([np.mean(f(z + h * e + sigma * ref) - f(z - h * e + sigma * ref)) / (2 * h) for e in np.eye(2)])
+    eps = np.random.default_rng(0).standard_normal((400_000, 2))
+    g = T.es_gradient(f(z + sigma * eps), f(z - sigma * eps), eps, sigma)
+    np.testing.assert_allclose(g, fd, rtol=0.05)
+    assert np.all(np.abs(fd) > 0.2)  # both coordinates are live
+
+
+def _fake_rollout(scn, n_steps):
+    """A stand-in for ``rollout_batch``, NumPy and the same on every machine: rows converge
+    where eta2 is near 0.72 (a band that narrows with q0_3), sooner nearer to it."""
+    eta2, q = np.asarray(scn.ctrl.eta2, float), np.asarray(scn.q0, float)[:, 2]
+    miss = np.abs(eta2 - 0.72) - 0.1 - 0.3 * (q - 0.7)
+    status = np.where(miss < 0, 0, np.where(miss < 0.05, 3, 1))
+    t = np.where(status == 0, 40 + 80 * np.abs(eta2 - 0.72) + 20 * q, np.nan)
+    return dict(status=status, t_converged=t, max_abs_tau=1 + eta2 * q)
+
+
+def test_the_mean_objective_gives_todays_bits(monkeypatch):
+    """``objective="mean"``, given or not, reproduces every method's result as the code before
+    the objectives had it (numbers recorded from that code, on the stand-in rollout)."""
+    monkeypatch.setattr(T, "rollout_batch", _fake_rollout)
+    d = load_definition(dict(TINY, base=dict(TINY["base"], eta2=0.45)))
+    today = {  # method: best validation objective, its z, the tuned eta2, the sum of the minibatch objectives
+        "es": (0.7057196091893881, 0.5258192202498816, 0.628507, 35.50968683914859),
+        "cma": (0.6847607098155019, 0.9368523822399468, 0.718463, 17.094868227111213),
+        "random": (0.7000967065799192, 1.002147238235398, 0.731481, 14.623922501404497),
+    }
+    for kw in ({}, {"objective": "mean"}):
+        res = T.tune(d, ["eta2"], methods=tuple(today), settings=SETTINGS, held_out_rows=32, progress=False, **kw)
+        got = {
+            tr.method: (tr.best_f, float(tr.best_z[0]), res["values"][tr.method]["eta2"], float(sum(tr.objective)))
+            for tr in res["traces"]
+        }
+        assert got == today
+        assert res["table"]["t_conv_median"].tolist()[1:] == [62.88831040586338, 55.691830405863385, 56.48735040586338]
+
+
+def test_worst_level_is_what_a_check_scores(monkeypatch):
+    """``worst:dist``: a validation check scores the largest per-level mean of the rows' scores."""
+    monkeypatch.setattr(T, "rollout_batch", _fake_rollout)
+    grid = dict(TINY, axes=dict(TINY["axes"], dist={"values": [0.0, 1e-5]}))
+    d = load_definition(grid)
+    s = T.Settings(iters=1, train_rows=16, rows=4, pairs=2, check_every=1, check_rows=16)
+    res = T.tune(d, ["eta2"], settings=s, held_out_rows=16, progress=False, objective="worst:dist")
+    valid, tr = res["pools"]["valid"], res["traces"][0]
+    met = _fake_rollout(res["evaluator"].scenario(valid, np.arange(16)), 0)  # the start's parameters
+    scores = T.row_scores(met, T.Objective(d.run.t_final, tr.tau_max))
+    per_level = [scores[valid.rows["dist"] == v].mean() for v in (0.0, 1e-5)]
+    assert tr.checks[0][1] == max(per_level) != np.mean(scores)
+    assert res["bias"]["objective"].tolist() == ["worst:dist"]
+
+
+WIDE = dict(  # two random axes, one with a bounded range, and a grid axis
+    TINY,
+    axes=dict(TINY["axes"], model_error={"uniform": [-0.1, 0.1]}, dist={"values": [0.0, 1e-5]}),
+)
+
+
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (
+            ["--widen", "model_error=-1:0.2"],
+            "'--widen' model_error=-1:0.2: outside the values model_error accepts (> -1)",
+        ),
+        (["--shift", "model_error=-1.5:0"], "'--shift' model_error=-1.5:0: outside the values model_error accepts"),
+        (["--shift", "dist=0:1"], "'--shift' dist: not a random axis of"),
+        (["--widen", "dist=0:1"], "'--widen' dist: not a random axis of"),
+        (["--objective", "worst:model_error"], "'model_error' is not a grid axis of"),
+        (["--train-file", "{tiny}", "--objective", "worst:dist"], "'dist' is not a grid axis of"),
+        (["--train-file", "{slow}"], "'--train-file' * runs dt = 0.01 s, t_final = 100 s"),
+        (["--shift-file", "{slow}"], "'--shift-file' * runs dt = 0.01 s, t_final = 100 s"),
+        (["--train-file", "{axis}"], "sweeps it as an axis (eta2)"),
+    ],
+)
+def test_cli_refuses_bad_objectives_and_rows(args, msg, tiny_file, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(T, "rollout_batch", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    files = dict(
+        wide=WIDE,
+        slow=dict(WIDE, run=dict(TINY["run"], dt=0.01)),
+        axis=dict(WIDE, axes=dict(WIDE["axes"], eta2={"values": [0.6, 0.7]})),
+    )
+    for name, spec in files.items():
+        (tmp_path / f"{name}.toml").write_text(_toml(spec))
+    args = [a.format(tiny=tiny_file, **{n: tmp_path / f"{n}.toml" for n in files}) for a in args]
+    assert main(["tune", str(tmp_path / "wide.toml"), "--tune", "eta2", *args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pmlum: error: ") and all(m in err for m in msg.split(" * ")) and err.count("\n") == 1, err
+
+
+def test_widen_changes_only_the_training_rows():
+    """--widen draws the training rows' axis from the wider range (the other axes' draws kept);
+    validation, held-out and shifted rows are the file's; the bias estimate's fresh rows come
+    from the widened distribution."""
+    d = load_definition(WIDE)
+    s = T.Settings(train_rows=64, rows=4, pairs=2, check_rows=16)
+    pools = [
+        T.draw_pools(d, *T.conditions(d, ["eta2"], widen=w)[1:], s, 32) for w in ({}, {"model_error": (-0.4, 0.4)})
+    ]
+    (base, wide) = pools
+    for name in ("valid", "held", "shifted"):
+        pd.testing.assert_frame_equal(base[name].rows, wide[name].rows)
+    assert base["fresh"] is base["held"] and wide["fresh"] is not wide["held"]
+    for p in (wide["train"], wide["fresh"]):
+        e = p.rows["model_error"]
+        assert e.between(-0.4, 0.4).all() and (e.abs() > 0.1).mean() > 0.5, e.describe()
+    pd.testing.assert_frame_equal(
+        base["train"].rows.drop(columns="model_error"), wide["train"].rows.drop(columns="model_error")
+    )
+    assert base["train"].rows["model_error"].abs().max() < 0.1
+    assert "--widen model_error uniform in [-0.4, 0.4)" in wide["train"].definition.source
+
+
+def test_the_default_shift_doubles_each_random_axis_within_its_accepted_values():
+    spec = dict(
+        TINY,
+        axes={
+            "q0_3": {"uniform": [0.7, 0.9]},
+            "eta1": {"uniform": [0.5, 0.9]},  # in [0, 1): clipped below 1
+            "model_error": {"uniform": [-0.6, 0.6]},  # > -1: clipped above -1
+            "qd0_3": {"normal": {"mean": 0.0, "std": 0.02, "low": -0.05, "high": 0.05}},
+            "model_error_m": {"normal": {"mean": 0.0, "std": 0.1}},  # unbounded: bounded at > -1
+            "dist": {"values": [0.0, 1e-5]},  # a grid axis: kept
+        },
+    )
+    d = load_definition(spec)
+    got = T.default_shift(d)
+    assert got == {
+        "q0_3": dict(kind="uniform", low=0.6, high=1.0),
+        "eta1": dict(kind="uniform", low=0.3, high=np.nextafter(1.0, 0)),
+        "model_error": dict(kind="uniform", low=np.nextafter(-1.0, 0), high=1.2),
+        "qd0_3": dict(kind="normal", mean=0.0, std=0.04, low=-0.1, high=0.1),
+        "model_error_m": dict(kind="normal", mean=0.0, std=0.2, low=np.nextafter(-1.0, 0), high=np.inf),
+    }, got
+    _, _, shifted = T.conditions(d, ["eta2"])
+    assert shifted.axes["dist"] == d.axes["dist"] and shifted.axes["eta1"].high < 1
+    assert "shifted (twice each random axis's half-width): q0_3 uniform in [0.6, 1)" in shifted.source
+    rows = T.Pool.draw(shifted, 256, 4).rows
+    assert rows["q0_3"].between(0.6, 1.0).all() and (~rows["q0_3"].between(0.7, 0.9)).mean() > 0.3
+    assert rows["eta1"].lt(1).all() and rows["model_error"].gt(-1).all() and rows["model_error_m"].gt(-1).all()
+
+
+def test_the_run_folder_holds_the_ood_table_and_the_bias(tiny_file, tmp_path, capsys):
+    """A CVaR run: ood.csv and ood.md hold the held-out and shifted rows side by side for the
+    defaults and the result, bias.csv the bias estimate; the command prints them."""
+    args = ["tune", str(tiny_file), "--tune", "eta2", "--iters", "2", "--train-rows", "16", "--rows", "4"]
+    args += ["--pairs", "2", "--check-every", "2", "--check-rows", "16", "--held-out-rows", "16"]
+    args += ["--objective", "cvar:0.5", "--shift", "q0_3=0.6:1.0", "--out", str(tmp_path / "o"), "--no-progress"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    out = tmp_path / "o"
+    ood, bias = pd.read_csv(out / "ood.csv"), pd.read_csv(out / "bias.csv")
+    assert ood["setting"].tolist() == ["defaults", "es"] and (ood[["held_n", "shifted_n"]] == 16).all().all()
+    for col in ("held_success", "shifted_success", "held_objective", "shifted_objective", "shifted_mcnemar_p"):
+        assert col in ood
+    assert bias[["method", "objective", "train_rows", "fresh_rows"]].values.tolist() == [["es", "cvar:0.5", 16, 16]]
+    np.testing.assert_allclose(bias["bias"], bias["fresh_objective"] - bias["train_objective"])
+    assert bias["bias_ci_lo"][0] <= bias["bias"][0] <= bias["bias_ci_hi"][0]
+    md = (out / "ood.md").read_text()
+    assert "--shift q0_3 uniform in [0.6, 1)" in md and "Simulation optimization bias" in md and md.strip() in printed
+    assert 'objective = "cvar:0.5"' in (out / "tuned.toml").read_text()
+    assert json.loads((out / "run.json").read_text())["objective"] == "cvar:0.5"

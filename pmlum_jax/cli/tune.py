@@ -28,11 +28,13 @@ def _settings(a):
 
 def check_args(a):
     """Everything checkable before a rollout: the file, the names and ranges, the budget, the
-    torque bound (one line each, exit 2). Returns ``(definition, settings, ranges, methods)``."""
+    torque bound, the objective, the training and shifted rows (one line each, exit 2).
+    Returns ``(definition, settings, ranges, methods, conditions)``, the last the keywords of
+    :func:`~pmlum_jax.tuning.tune` for the objective and the rows."""
     import math
 
     from ..sweep import load_definition
-    from ..tuning import METHODS, Pool, make_space, parse_range
+    from ..tuning import METHODS, Pool, conditions, make_space, parse_ranges
 
     s = _settings(a)
     s.check()
@@ -48,15 +50,24 @@ def check_args(a):
     d = load_definition(a.file)
     if not d.random_axes:
         raise UserError(f"{a.file}: has no random axes (uniform or normal): no rows to hold out")
-    ranges = dict(parse_range(r) for r in a.range or ())
+    ranges = parse_ranges(a.range)
     make_space(d, a.tune, ranges, Pool.draw(d, 1, d.seed + 1))
-    return d, s, ranges, methods
+    example = "model_error=-0.2:0.2"
+    rows = dict(
+        objective=a.objective,
+        train=a.train_file,
+        widen=parse_ranges(a.widen, "--widen", example),
+        shift=parse_ranges(a.shift, "--shift", example),
+        shift_file=a.shift_file,
+    )
+    conditions(d, a.tune, ranges, **rows)
+    return d, s, ranges, methods, rows
 
 
 def cmd_tune(a):
-    from ..tuning import tune
+    from ..tuning import ood_text, tune
 
-    d, s, ranges, methods = check_args(a)
+    d, s, ranges, methods, rows = check_args(a)
     out = prepare_out_dir(a.out if a.out else new_out_dir(f"tune-{d.name}"), reuse=True)
     command = "pmlum " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv[1:2] == ["tune"] else ""
     t0 = time.perf_counter()
@@ -71,6 +82,7 @@ def cmd_tune(a):
             tau_max=a.tau_max,
             w_tau=a.w_tau,
             w_fail=a.w_fail,
+            **rows,
             out=out,
             progress=not a.no_progress,
             command=command,
@@ -85,7 +97,11 @@ def cmd_tune(a):
         print(f"  {m}: " + ", ".join(f"{k} = {x}" for k, x in v.items()))
     if len(methods) > 1:
         print(f"tuned.toml holds {res['chosen']}'s result, the lowest validation objective")
-    print(f"wrote {out}/tuned.toml, comparison.md, comparison.csv, history.csv, checks.csv, progress.png")
+    print(ood_text(res["pools"], res["ood"], res["bias"]))
+    print(
+        f"wrote {out}/tuned.toml, comparison.md, comparison.csv, ood.md, ood.csv, bias.csv, history.csv, "
+        "checks.csv, progress.png"
+    )
 
 
 def register(sub):
@@ -100,8 +116,14 @@ def register(sub):
         description="Tune continuous controller options on the rows of a sweep definition: training, "
         "validation and held-out rows are drawn from its axes with the seeds seed+1, +2, +3. The objective "
         "per row: t_converged / t_final if converged, else w_fail + a grade; plus w_tau * max(0, "
-        "max_abs_tau / tau_max - 1). Writes tuned.toml (for --params) to --out; re-running the same "
-        "command resumes; Ctrl-C writes the best parameters so far.",
+        "max_abs_tau / tau_max - 1); --objective says how a candidate's row scores become its objective. "
+        "Training rows may come from a wider distribution (--widen, --train-file) than the one judged. Every "
+        "run also judges the defaults and each result out of distribution, on shifted rows (--shift, "
+        "--shift-file; default: twice each random axis's half-width around its centre, clipped to the values "
+        "the axis accepts), side by side with the held-out rows (ood.md), and estimates the simulation "
+        "optimization bias: each result's objective on fresh rows of its training distribution minus that on "
+        "its training rows. Writes tuned.toml (for --params) to --out; re-running the same command resumes; "
+        "Ctrl-C writes the best parameters so far.",
     )
     s.add_argument("file", help="sweep definition with random axes, e.g. sweeps/mc_aap1_robust.toml")
     s.add_argument(
@@ -131,6 +153,39 @@ def register(sub):
     s.add_argument("--tau-max", type=float, help="torque bound [N m] (default: the start's p95 on validation rows)")
     s.add_argument("--w-tau", type=float, default=1.0, help="weight of the torque excess (default 1)")
     s.add_argument("--w-fail", type=float, default=3.0, help="cost of a row that does not converge (default 3)")
+    s.add_argument(
+        "--objective",
+        default="mean",
+        metavar="KIND",
+        help="mean (default: the mean row score), cvar:ALPHA (the mean of the worst ALPHA fraction of the rows' "
+        "scores, 0 < ALPHA <= 1; EPOpt's CVaR) or worst:AXIS (the largest per-level mean score over the levels "
+        "of a grid axis of the file, e.g. worst:dist)",
+    )
+    s.add_argument(
+        "--train-file",
+        metavar="FILE",
+        help="draw the training rows from this sweep file instead (same [run] dt and t_final; its [base] "
+        "sets the options not tuned); validation and held-out rows stay the file's",
+    )
+    s.add_argument(
+        "--widen",
+        action="append",
+        metavar="AXIS=LO:HI",
+        help="train on a random axis drawn uniform in [LO, HI) instead (training rows only; repeatable), "
+        "e.g. model_error=-0.3:0.3",
+    )
+    s.add_argument(
+        "--shift",
+        action="append",
+        metavar="AXIS=LO:HI",
+        help="the shifted rows draw this random axis uniform in [LO, HI) (repeatable; the other axes as in "
+        "the file); default: every random axis at twice its half-width",
+    )
+    s.add_argument(
+        "--shift-file",
+        metavar="FILE",
+        help="draw the shifted rows from this sweep file (same [run] dt and t_final; --shift applies to it)",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the directions and the minibatches")
     s.add_argument("--out", help="output folder (default: a new folder under results/); resumes a run there")
     s.add_argument("--no-progress", action="store_true")
