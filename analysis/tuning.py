@@ -40,6 +40,46 @@ MC = dict(
     held_out_rows=1024,
     out=str(RESULTS / "analysis" / "tuning" / "mc"),
 )
+RISK_SECTION = [  # the page's section on --objective, --widen, --train-file, the shift and the bias estimate
+    "## Objectives, wider training rows, the shift and the bias estimate",
+    "",
+    "`--objective` sets how a candidate's row scores become its objective. Each method only ranks candidates "
+    "by it (ES's antithetic estimate is then the gradient of the smoothed risk measure: the test suite checks it "
+    "against central differences of a smoothed CVaR), so every method takes every objective.",
+    "",
+    "- `mean` (the default): the mean score, as above; a run with it gives the same result, bit for bit, as "
+    "before the option existed.",
+    "- `cvar:ALPHA` (0 < ALPHA <= 1): the mean of the worst ceil(ALPHA n) of the n rows' scores, the "
+    "conditional value at risk that EPOpt (Rajeswaran et al., ICLR 2017) trains on. It is taken on each "
+    "iteration's `--rows` training rows, so with ALPHA below 1 / rows a candidate is ranked by its one worst row.",
+    "- `worst:AXIS`: the largest per-level mean score over the levels of a grid axis of the sweep file "
+    "(`worst:dist` on sweeps/mc_aap1_robust.toml: the worst of its four disturbance levels).",
+    "",
+    "**Training wider than judged.** `--widen AXIS=LO:HI` (repeatable) draws a random axis uniform in [LO, HI) "
+    "for the training rows only; the other axes' draws stay as they were. `--train-file FILE` draws the training "
+    "rows from another sweep file (the same `[run]` dt and t_final; its `[base]` sets the options not tuned); "
+    "`--widen` then applies to it. The validation rows, which choose each method's output, and the held-out rows "
+    "stay the file's.",
+    "",
+    "**Out of distribution.** Every run also runs the defaults and each result on `--held-out-rows` shifted rows "
+    "(seed + 4): `--shift AXIS=LO:HI` (repeatable: a random axis uniform in [LO, HI), the others as in the file), "
+    "or the rows of `--shift-file FILE` (with `--shift` applied to it); by default every random axis at twice its "
+    "half-width around its centre (a normal axis: twice its std and its bounds' distances from the mean), clipped "
+    "to the values the axis accepts (model_error > -1, eta1 < 1, ...). `ood.md` and `ood.csv` give success "
+    "(Wilson 95 % interval) and the objective on the held-out and the shifted rows side by side, and on the "
+    "shifted rows the rows gained and lost against the defaults (exact McNemar).",
+    "",
+    "**Simulation optimization bias** (Muratore et al., SPOTA, CoRL 2018): each result's objective on fresh "
+    "rows of its training distribution minus that on its own training rows, with a percentile bootstrap 95 % "
+    "interval (`bias.csv`, `ood.md`, printed). The fresh rows are the held-out rows, or with `--widen` or "
+    "`--train-file` as many rows drawn from the training distribution (seed + 5). A positive bias is how much "
+    "better the result looks on the rows it was tuned on than on rows it never saw; the shifted rows say how far "
+    "beyond its distribution it holds.",
+    "",
+    "A bad objective, axis or range is refused before any rollout, in one line naming the flag and the "
+    "accepted values (exit 2).",
+    "",
+]
 SLICES = (("eta1", "eta2"), ("e1", "e2"), ("P", "D"), ("approach_v", "eta2"), ("A_max", "approach_v"))
 PAPER_NAMES = ["eta1", "eta2", "e1", "e2", "approach_v", "approach_T", "sb_margin"]
 PAPER_RUN = dict(dt=0.005, t_final=150.0, verify_dt=1e-3)
@@ -462,6 +502,7 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         "gains only; 26 of 64 held-out conditions against the paper gains' 24, McNemar p = 0.69, at 14 times "
         "the peak torque) is gone: it was not re-run on these rows.",
         "",
+        *RISK_SECTION,
         "## Monte Carlo distribution (sweeps/mc_aap1_robust.toml)",
         "",
         f"Tuned: {', '.join(f'`{n}`' for n in space.names)} (P, D shared by both active links). {st.iters} "

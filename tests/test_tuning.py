@@ -564,3 +564,19 @@ def test_the_run_folder_holds_the_ood_table_and_the_bias(tiny_file, tmp_path, ca
     assert "--shift q0_3 uniform in [0.6, 1)" in md and "Simulation optimization bias" in md and md.strip() in printed
     assert 'objective = "cvar:0.5"' in (out / "tuned.toml").read_text()
     assert json.loads((out / "run.json").read_text())["objective"] == "cvar:0.5"
+
+
+def test_the_tuning_page_explains_objectives_shift_and_bias_as_its_script_writes_it():
+    """docs/tuning.md holds the section analysis/tuning.py writes (it was added there without a
+    re-run of the study); --help names the flags."""
+    from pathlib import Path
+
+    from analysis.tuning import RISK_SECTION
+    from pmlum_jax.cli import build_parser
+
+    page = (Path(__file__).resolve().parent.parent / "docs" / "tuning.md").read_text()
+    assert "\n".join(RISK_SECTION) in page
+    (sub,) = [a for a in build_parser()._actions if a.dest == "command"]
+    text = sub.choices["tune"].format_help()
+    for flag in ("--objective", "cvar:ALPHA", "worst:AXIS", "--widen", "--train-file", "--shift", "--shift-file"):
+        assert flag in text, flag
