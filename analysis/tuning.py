@@ -66,8 +66,9 @@ RISK_SECTION = [  # the page's section on --objective, --widen, --train-file, th
     "or the rows of `--shift-file FILE` (with `--shift` applied to it); by default every random axis at twice its "
     "half-width around its centre (a normal axis: twice its std and its bounds' distances from the mean), clipped "
     "to the values the axis accepts (model_error > -1, eta1 < 1, ...). `ood.md` and `ood.csv` give success "
-    "(Wilson 95 % interval) and the objective on the held-out and the shifted rows side by side, and on the "
-    "shifted rows the rows gained and lost against the defaults (exact McNemar).",
+    "(Wilson 95 % interval) and the objective on the held-out and the shifted rows side by side (the objective "
+    "NaN on a shift file without the grid axis of `worst:AXIS`), and on the shifted rows the rows gained and lost "
+    "against the defaults (exact McNemar).",
     "",
     "**Simulation optimization bias** (Muratore et al., SPOTA, CoRL 2018): each result's objective on fresh "
     "rows of its training distribution minus that on its own training rows, with a percentile bootstrap 95 % "

@@ -364,9 +364,13 @@ def conditions(d, names, ranges=None, objective: str = "mean", train=None, widen
             shift_d = _replaced(d, axes, f"{d.source} shifted (twice each random axis's half-width): {text}")
         except UserError as e:
             raise UserError(f"the default shift ({text}) gives invalid rows: {e}; name one with --shift") from None
-    for other in (train_d, shift_d):
-        if other is not d:
-            make_space(other, names, ranges, Pool.draw(other, 1, other.seed + 1))
+    pool = Pool.draw(d, 1, d.seed + 1)
+    for other, flag in ((train_d, "--train-file"), (shift_d, "--shift-file")):
+        if other is not d:  # the same arm's links, and the tuned options no axes there
+            m, m_other = (np.asarray(x.batch.q0).shape[1] for x in (pool, Pool.draw(other, 1, other.seed + 1)))
+            if m_other != m:
+                raise UserError(f"'{flag}' {other.source}: has {m_other} joints, {d.source} {m}; use one link count")
+            make_space(other, names, ranges, pool)
     return parse_objective(objective, d, *([train_d] if train_d is not d else [])), train_d, shift_d
 
 

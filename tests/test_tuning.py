@@ -475,6 +475,7 @@ WIDE = dict(  # two random axes, one with a bounded range, and a grid axis
         (["--train-file", "{slow}"], "'--train-file' * runs dt = 0.01 s, t_final = 100 s"),
         (["--shift-file", "{slow}"], "'--shift-file' * runs dt = 0.01 s, t_final = 100 s"),
         (["--train-file", "{axis}"], "sweeps it as an axis (eta2)"),
+        (["--shift-file", "{four}"], "'--shift-file' * has 4 joints, * 3; use one link count"),
     ],
 )
 def test_cli_refuses_bad_objectives_and_rows(args, msg, tiny_file, tmp_path, capsys, monkeypatch):
@@ -483,6 +484,7 @@ def test_cli_refuses_bad_objectives_and_rows(args, msg, tiny_file, tmp_path, cap
         wide=WIDE,
         slow=dict(WIDE, run=dict(TINY["run"], dt=0.01)),
         axis=dict(WIDE, axes=dict(WIDE["axes"], eta2={"values": [0.6, 0.7]})),
+        four=dict(WIDE, preset="AAAP1"),
     )
     for name, spec in files.items():
         (tmp_path / f"{name}.toml").write_text(_toml(spec))
