@@ -33,6 +33,7 @@ PROFILES = {  # name -> [base] entries
     "tuned": {**read_params(DOCS / "tuning" / "mc_aap1_robust.toml")},
 }
 THRESHOLDS = (0.9, 0.5)
+HOLD = 20.0  # s: a success is converged and held at least this long before the horizon
 DP = "double_pendulum (dfki-ric-underactuated-lab/double_pendulum)"
 
 
@@ -188,7 +189,7 @@ QUICK = ("passive_coulomb", "delay")  # the criteria of --quick, at their first 
 # The Coulomb model's velocity scale: the passive joint's friction at three levels, each with
 # three scales of its tanh, robust profile, dt 1 ms (the sharpest scale's slope needs it).
 SCALES = (0.01, 0.003, 0.001)
-SCALE_LEVELS = (1e-3, 0.01, 0.03)
+SCALE_LEVELS = (1e-5, 3e-5, 1e-4)  # around where the robust profile breaks down (the criterion: 1e-4)
 
 
 def scale_definition(quick: bool) -> dict:
@@ -214,16 +215,23 @@ def definition(c: Criterion, profile: str, quick: bool) -> dict:
     return dict(d, name=f"robustness_{c.key}_{profile}", base=base, run=run, axes=axes)
 
 
-def by_level(c: Criterion, df: pd.DataFrame) -> pd.DataFrame:
-    """Success (converged and held) per level, Wilson 95 % interval, median t_converged and
-    the failure counts."""
+def success(df: pd.DataFrame, t_final: float) -> pd.Series:
+    """Converged and held at least :data:`HOLD` s: with noise a cycling row can pass through
+    the box in the horizon's last steps and end ``converged``; it has not converged."""
+    return df["status"].eq("converged") & (df["t_converged"] <= t_final - HOLD)
+
+
+def by_level(c: Criterion, df: pd.DataFrame, t_final: float = 200.0) -> pd.DataFrame:
+    """Success (:func:`success`) per level, Wilson 95 % interval, median t_converged of the
+    successes, the rows that end converged only in the last :data:`HOLD` s, and the failure counts."""
     rows = []
     for level in dict.fromkeys(df[c.axes[0]].tolist()):
         g = df[df[c.axes[0]] == level]
-        k, n = int(g["status"].eq("converged").sum()), len(g)
+        ok = success(g, t_final)
+        k, n = int(ok.sum()), len(g)
         lo, hi = wilson_interval(k, n)
         counts = g["status"].value_counts()
-        t = g.loc[g["status"].eq("converged"), "t_converged"]
+        t = g.loc[ok, "t_converged"]
         rows.append(
             {
                 "level": level,
@@ -233,6 +241,7 @@ def by_level(c: Criterion, df: pd.DataFrame) -> pd.DataFrame:
                 "lo": lo,
                 "hi": hi,
                 "median t_converged": float(t.median()) if len(t) else float("nan"),
+                "converged late": int(g["status"].eq("converged").sum()) - k,
                 **{s: int(counts.get(s, 0)) for s in ("not_switched", "steering_failed", "timeout", "diverged")},
             }
         )
@@ -317,7 +326,7 @@ def main(argv=None) -> dict:
             d = definition(c, p, a.quick)
             df = run_sweep(d, out=None if work is None else work / d["name"], progress=not a.quick)
             frames[(c.key, p)] = df
-            tables[(c.key, p)] = by_level(c, df)
+            tables[(c.key, p)] = by_level(c, df, d["run"]["t_final"])
     d = scale_definition(a.quick)
     scale = run_sweep(d, out=None if work is None else work / d["name"], progress=not a.quick)
     hardware = {}
@@ -336,7 +345,9 @@ def page(criteria, tables, hardware, figs, quick) -> list[str]:
         "# Robustness: what a real arm adds",
         "",
         "Success (every joint converged into the Monte Carlo study's tolerance box, 5 mrad and 5 mrad/s, and",
-        "held there to the 200 s horizon) against the level of each uncertainty of docs/options.md, for the",
+        f"held there to the 200 s horizon, for at least the last {HOLD:g} s: with noise a row that keeps cycling",
+        "can pass through the box in the last steps and end `converged`; those rows are counted as failures",
+        "and in the CSV's `converged late`) against the level of each uncertainty of docs/options.md, for the",
         'literal method (`profile = "paper"`), the robust profile and the shipped tuned file',
         "(`docs/tuning/mc_aap1_robust.toml`, tuned on the ideal loop). Each level holds 200 rows drawn from",
         "the Monte Carlo study's distribution (`sweeps/mc_aap1_robust.toml`: random initial angles and PL",
@@ -391,7 +402,7 @@ def scale_section(df: pd.DataFrame) -> list[str]:
     for level, g in df.groupby("coulomb_3"):
         row = {"coulomb_3 [N m]": fmt(level)}
         for v, h in g.groupby("coulomb_v"):
-            k, n = int(h["status"].eq("converged").sum()), len(h)
+            k, n = int(success(h, 200.0).sum()), len(h)
             lo, hi = wilson_interval(k, n)
             row[f"coulomb_v = {fmt(v)} rad/s"] = f"{100 * k / n:.1f} % [{100 * lo:.0f}-{100 * hi:.0f}]"
         rows.append(row)
@@ -423,7 +434,7 @@ def hardware_section(hardware: dict) -> list[str]:
     ]
     rows = []
     for p, df in hardware.items():
-        k, n = int(df["status"].eq("converged").sum()), len(df)
+        k, n = int(success(df, raw["run"]["t_final"]).sum()), len(df)
         lo, hi = wilson_interval(k, n)
         counts = df["status"].value_counts()
         rows.append(

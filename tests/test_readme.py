@@ -204,7 +204,7 @@ def test_every_number_of_what_it_shows_is_on_its_page():
     """Each number of a headline is on the page its row links to (written by its analysis
     script), at the README's precision: a number typed by hand, or left behind by a rerun, fails."""
     rows = table_rows(section("What it shows"))
-    assert len(rows) == 5
+    assert len(rows) == 6
     for study, headline in rows:
         page = ROOT / "docs" / re.search(r"\(docs/([^)]+)\)", study).group(1)
         generated = page.read_text().split("## What each change bought")[0]  # not the hand-written notes
@@ -237,5 +237,5 @@ def test_readme_links_stay_inside_the_repository():
     for link in links:
         assert not link.startswith(("http://", "https://", "/", "..")), link
         assert (ROOT / link).exists(), link
-    for page in ("method", "paper_cases", "monte_carlo", "roa", "tuning", "performance"):
+    for page in ("method", "paper_cases", "monte_carlo", "roa", "tuning", "robustness", "options", "performance"):
         assert f"docs/{page}.md" in links, page
