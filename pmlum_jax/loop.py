@@ -28,7 +28,7 @@ import numpy as np
 from . import actuator, estimator, perturbation, plant, sensor
 from .controllers import when
 from .errors import UserError
-from .params import Param, check_param, config_type
+from .params import Param, check_param, config_type, refuse_unknown
 
 OPTIONS = (
     Param(
@@ -151,9 +151,7 @@ def check_stiffness(arm, cfg, dt, key=lambda name: f"'{name}'"):
 def resolve(n: int, given: dict) -> dict:
     """Validated values of every option (the defaults, overridden by ``given``; ``None`` keeps
     the default); per-joint options as arrays of n (joints) or n - 1 (active) entries."""
-    unknown = sorted(set(given) - set(BY_NAME))
-    if unknown:
-        raise UserError(f"unknown uncertainty option '{unknown[0]}'; accepted: {', '.join(BY_NAME)}")
+    refuse_unknown(given, BY_NAME, "uncertainty option")
     out = {}
     for p in HARDWARE:
         v = given.get(p.name)

@@ -260,9 +260,7 @@ def resolve(m: int, profile: str = "paper", **given) -> dict:
     choose ``profile = "paper"`` and switch remedies on one by one instead).
     """
     profile = check_profile(profile)
-    unknown = sorted(set(given) - set(BY_NAME))
-    if unknown:
-        raise UserError(f"unknown controller parameter '{unknown[0]}'; accepted: {', '.join(BY_NAME)}")
+    refuse_unknown(given, BY_NAME, "controller parameter")
     out = {}
     for p in CONTROL:
         value = given.get(p.name)
@@ -283,6 +281,13 @@ def config_type(name: str, options: tuple, doc: str):
     cls = NamedTuple(name, [(p.name, object) for p in options])
     cls.__doc__ = f"{doc} Fields: " + ", ".join(f"{p.name} [{p.unit or '-'}]" for p in options) + "."
     return cls
+
+
+def refuse_unknown(given, names, what: str) -> None:
+    """A one-line :class:`UserError` for the first key of ``given`` not in ``names``."""
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise UserError(f"unknown {what} '{unknown[0]}'; accepted: {', '.join(names)}")
 
 
 def check_profile(profile) -> str:

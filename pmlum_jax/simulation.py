@@ -35,7 +35,8 @@ from .model import (
     relative_trig,
     solve_terms,
 )
-from .params import resolve
+from .params import BY_NAME as CONTROL_NAMES
+from .params import refuse_unknown, resolve
 from .trig import sincos_parts
 
 STATUSES = ("converged", "not_switched", "steering_failed", "timeout", "diverged")
@@ -767,6 +768,7 @@ def make_scenario(
     (default: the delay + 1). Raises :class:`UserError` (a ``ValueError``) naming the offending field.
     """
     n = int(arm.m.shape[-1])
+    refuse_unknown(options, [*CONTROL_NAMES, *loop.BY_NAME], "option")
     ctrl = {k: v for k, v in options.items() if k not in loop.BY_NAME}
     values = loop.resolve(n, {k: v for k, v in options.items() if k in loop.BY_NAME})
     dt = _scalar("dt", dt, positive=True)
