@@ -60,6 +60,7 @@ HYBRID_OPTIONS = dict(sb_margin=0.3, link_m_feedback=True)
 STAGE1, STEER, DONE = 0, 1, 2  # pmlum_jax.controllers' mode codes (APPROACH is off here)
 STATUSES = ("converged", "not_switched", "steering_failed", "timeout", "diverged")
 QD_DIVERGED = 1e3  # pmlum_jax.simulation.QD_DIVERGED
+TURN_DIVERGED = 2 * math.pi  # pmlum_jax.simulation.TURN_DIVERGED
 
 _PI = math.pi
 _TWO_PI = 2 * math.pi
@@ -324,6 +325,9 @@ def numpy_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15
     t_c, T, A, t1, t_switch, t_conv = (np.full(B, np.nan) for _ in range(6))
     max_tau = np.zeros(B)
     bad = np.zeros(B, bool)
+    # simulation._reach of links 0 and 1 at the start, plus a turn: how far it may grow in stage 1
+    far0 = np.sqrt((x0 - qa0) * (x0 - qa0) + w0 * w0 / P0) + TURN_DIVERGED
+    far1 = np.sqrt((x1 - qa1) * (x1 - qa1) + w1 * w1 / P1) + TURN_DIVERGED
 
     def accel(t, t_piece, x0, x1, w0, w1):
         v0 = -P0 * (x0 - qa0) - D0 * w0
@@ -347,6 +351,9 @@ def numpy_hybrid(q0, qd0, q_d=Q_D, P=P_BENCH, D=D_BENCH, dt=DT_BENCH, n_steps=15
             # -- simulation._state_events on the state at t
             bad |= ~(np.isfinite(x0) & np.isfinite(x1) & np.isfinite(x2))
             bad |= ~((np.abs(w0) < QD_DIVERGED) & (np.abs(w1) < QD_DIVERGED) & (np.abs(w2) < QD_DIVERGED))
+            reach0 = np.sqrt((x0 - qa0) * (x0 - qa0) + w0 * w0 / P0)
+            reach1 = np.sqrt((x1 - qa1) * (x1 - qa1) + w1 * w1 / P1)
+            bad |= (mode == STAGE1) & (n_cycles == 0) & ~((reach0 <= far0) & (reach1 <= far1))
             sa = (np.abs(x0 - qa0) <= p["e1"]) & (np.abs(x1 - qa1) <= p["e1"])
             sa &= (np.abs(w0) <= p["e2"]) & (np.abs(w1) <= p["e2"])
             t1 = np.where(np.isnan(t1) & sa & ~bad, t, t1)
@@ -658,6 +665,8 @@ def _build(trig: str):
             t_conv = math.nan
             max_tau = 0.0
             bad = False
+            far0 = math.sqrt((x0 - qa0) * (x0 - qa0) + w0 * w0 / P0) + TURN_DIVERGED
+            far1 = math.sqrt((x1 - qa1) * (x1 - qa1) + w1 * w1 / P1) + TURN_DIVERGED
             for k in range(n_steps + 1):
                 t = k * dt
                 # -- simulation._state_events on the state at t
@@ -669,6 +678,14 @@ def _build(trig: str):
                         and abs(w0) < QD_DIVERGED
                         and abs(w1) < QD_DIVERGED
                         and abs(w2) < QD_DIVERGED
+                        and not (
+                            mode == STAGE1
+                            and n_cycles == 0
+                            and (
+                                math.sqrt((x0 - qa0) * (x0 - qa0) + w0 * w0 / P0) > far0
+                                or math.sqrt((x1 - qa1) * (x1 - qa1) + w1 * w1 / P1) > far1
+                            )
+                        )
                     )
                 sa = abs(x0 - qa0) <= e1 and abs(x1 - qa1) <= e1 and abs(w0) <= e2 and abs(w1) <= e2
                 if t1 != t1 and sa and not bad:

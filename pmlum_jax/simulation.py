@@ -40,6 +40,7 @@ from .trig import sincos_parts
 
 STATUSES = ("converged", "not_switched", "steering_failed", "timeout", "diverged")
 QD_DIVERGED = 1e3  # |qd| [rad/s] beyond which a trajectory is declared diverged
+TURN_DIVERGED = 2 * np.pi  # [rad] how far an active joint's reach (_reach) may grow before its first cycle
 
 
 class Scenario(NamedTuple):
@@ -225,9 +226,22 @@ def controller_arm(scn: Scenario) -> Arm:
     return scn.arm if scn.arm_ctrl is None else scn.arm_ctrl
 
 
-def _is_bad(c: "Carry"):
-    """Diverged: flagged before, or a non-finite state, or ``|qd| >= QD_DIVERGED``."""
-    return c.diverged | ~(C.every(jnp.isfinite(c.q)) & C.every(jnp.abs(c.qd) < QD_DIVERGED))
+def _reach(scn: Scenario, q, qd):
+    """How far from its target eq. 16 can take each active joint from the state ``(q, qd)``,
+    ``sqrt(e^2 + qd^2 / P)``, shape (m,): on its linear loop ``(P e^2 + e'^2)' = -2 D e'^2``,
+    so the reach never grows (docs/method.md §3)."""
+    e, v = q[:-1] - scn.q_d[:-1], qd[:-1]
+    return jnp.sqrt(e * e + v * v / scn.ctrl.P)
+
+
+def _is_bad(scn: Scenario, c: "Carry"):
+    """Diverged: flagged before, a non-finite state, ``|qd| >= QD_DIVERGED``, or, while
+    eq. 16 alone has acted (stage 1 before any cycle), an active joint whose :func:`_reach`
+    has grown by more than ``TURN_DIVERGED`` since the start (the loop has lost it)."""
+    st = c.steer
+    held = (st.mode == C.STAGE1) & (st.n_cycles == 0) & (st.n_approach == 0)
+    lost = held & ~C.every(_reach(scn, c.q, c.qd) <= _reach(scn, scn.q0, scn.qd0) + TURN_DIVERGED)
+    return c.diverged | lost | ~(C.every(jnp.isfinite(c.q)) & C.every(jnp.abs(c.qd) < QD_DIVERGED))
 
 
 def _at_target(scn: Scenario, q, qd):
@@ -245,7 +259,7 @@ def _state_events(scn: Scenario, c: "Carry", t, barrier=None) -> "Carry":
     exit from the tolerance box (``t_converged`` is the start of the current stay).
     ``barrier``: a function the tests that several of them share pass through (the batched
     step's fusion barrier; the result is the same)."""
-    bad = _is_bad(c)
+    bad = _is_bad(scn, c)
     inside = _at_target(scn, c.q, c.qd) & ~bad
     if barrier is not None:
         bad, inside = barrier((bad, inside))
@@ -552,10 +566,12 @@ def metrics(scn: Scenario, c: Carry) -> dict:
     status: converged (every joint inside the tolerance box at every step from
     ``t_converged`` to the horizon), not_switched (never reached S_1), timeout (still
     steering at the end), steering_failed (switched, but not in the box at the end and not
-    steering), diverged (non-finite state or ``|qd| >= 1e3`` rad/s; the row is frozen at its
-    last finite state). ``t_converged`` is the start of the final, uninterrupted stay in the
-    box (NaN unless converged); ``t_first_entry`` the first entry, which may be followed by
-    an exit.
+    steering), diverged (a non-finite state, ``|qd| >= 1e3`` rad/s, or, in stage 1 before
+    any cycle, an active joint whose reach under eq. 16 has grown by a turn (:func:`_is_bad`):
+    a loop that pumps energy in, which a coarse dt may hold below 1e3 rad/s, docs/method.md
+    §3; the row is frozen at its state when flagged).
+    ``t_converged`` is the start of the final, uninterrupted stay in the box (NaN unless
+    converged); ``t_first_entry`` the first entry, which may be followed by an exit.
     """
     err = C.wrap(c.q - scn.q_d)
     target_xy = endpoint(controller_arm(scn), scn.q_d)

@@ -135,6 +135,27 @@ def test_roa_takes_eta_from_the_profile_unless_given(argv, eta, tmp_path, capsys
     assert set(df["eta1"]) == {eta} and set(df["eta2"]) == {eta}
 
 
+def test_a_row_that_blows_up_in_stage_1_ends_diverged():
+    """The row as met: its plant 4.5 % lighter than the model, the loop pumps the PL up to
+    276 rad/s and sends the links round (71 kN m), never reaching |qd| = 1e3 at this dt: it
+    ended not_switched. Diverged once an active joint's reach under eq. 16 has grown by a
+    turn (at 49 s, 7.0 kN m); the plant 4.5 % heavier stays not_switched, its PL spinning at
+    1.2 rad/s (18 turns)."""
+    from pmlum_jax.sweep import run_sweep
+
+    d = {
+        "name": "blowup",
+        "preset": "AAAP1",
+        "case": "A",
+        "base": {"eta1": 0.7, "eta2": 0.7},
+        "run": {"dt": 0.01, "t_final": 150.0},
+        "axes": {"model_error": {"values": [-0.045, 0.045]}},
+    }
+    df = run_sweep(d, progress=False)
+    assert df["status"].tolist() == ["diverged", "not_switched"]
+    assert np.isnan(df["t_switch"]).all() and df["max_abs_tau"][0] < 1e4 and df["max_abs_tau"][1] < 2.0
+
+
 # ----------------------------------------------------------------------------- report folders
 
 
