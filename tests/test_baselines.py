@@ -85,6 +85,20 @@ def _compare_hybrid(q0, qd0, n_steps, trig="libm", fn=bl.numba_hybrid, **ctrl):
     return met, got
 
 
+@pytest.mark.slow  # a check of the bench's baselines
+@pytest.mark.parametrize("fn", [bl.numpy_hybrid, bl.numba_hybrid])
+def test_the_baselines_flag_a_stage_1_that_loses_its_links_as_the_engine_does(fn):
+    """Past RK4's stability limit (dt = 2.9 s) stage 1 grows: each row is diverged once a
+    link's reach under eq. 16 has grown by a turn (simulation._is_bad), below 1e3 rad/s,
+    and frozen at the same step in the engine and the baselines."""
+    if fn is bl.numba_hybrid:
+        pytest.importorskip("numba")
+    q0, qd0 = bl.start_states(8, seed=2, noise=0.5)
+    met, got = _compare_hybrid(q0, qd0, 60, trig="engine", fn=fn, dt=2.9)
+    assert (met["status"] == 4).all() and (np.abs(got["qd"]) < 1e3).all()
+    np.testing.assert_array_equal(got["max_abs_tau"], met["max_abs_tau"])
+
+
 @pytest.mark.slow  # the bitwise Numba check below runs the same loop in the default set
 def test_numba_hybrid_matches_engine(states):
     """The bench's scenario (paper profile, sb_margin 0.3, link-m feedback), 150 s."""
