@@ -41,6 +41,12 @@ uniform in the interval per iteration, the best by its score kept). Every ``chec
 iterations the current parameters (ES: the mean; CMA-ES: its mean; random: its best) are
 scored on the validation rows; the output is the best checked point. Held-out rows are
 never seen by a method (:func:`compare`).
+
+Where it runs. In this process, or on a Dask cluster (``--executor dask``, ``--scheduler
+ADDRESS``): each candidate of an iteration, on the iteration's rows, is a task
+(:class:`DaskRollouts`), and the validation and held-out rows run in tasks of that size. A
+row's metrics do not depend on the batch it runs in, so the result equals the local run's bit
+for bit, and a worker lost mid-iteration costs only the time to run its tasks again.
 """
 
 from __future__ import annotations
@@ -286,12 +292,61 @@ def row_scores(met: dict, obj: Objective) -> np.ndarray:
 # --- running candidates --------------------------------------------------------------------
 
 
+def rollout_numpy(scn, n_steps: int) -> dict:
+    """The metrics of :func:`rollout_batch` as NumPy arrays: what one call, or one Dask task, returns."""
+    return {k: np.asarray(a) for k, a in rollout_batch(scn, n_steps).items()}
+
+
+def local_rollouts(scenarios, n_steps: int) -> list:
+    """The metrics of each stacked scenario, one call after another in this process."""
+    return [rollout_numpy(scn, n_steps) for scn in scenarios]
+
+
+@dataclasses.dataclass(frozen=True)
+class DaskRollouts:
+    """The stacked scenarios as tasks of a Dask ``client``, each cut into tasks of ``rows``
+    rows (an iteration's candidate on its rows), gathered in order. A row's metrics do not
+    depend on the batch it runs in, so they equal :func:`local_rollouts`' bit for bit; a task
+    whose worker is lost runs again elsewhere with the same result."""
+
+    client: object
+    rows: int
+
+    def __call__(self, scenarios, n_steps: int) -> list:
+        from .cluster import dask_map
+
+        cut = [(scn, s) for scn in scenarios for s in range(0, len(scn.q0), self.rows)]
+        parts = [jax.tree.map(lambda a, s=s: a[s : s + self.rows], scn) for scn, s in cut]
+        return dask_map(self.client, rollout_numpy, parts, n_steps=n_steps)
+
+
+@contextlib.contextmanager
+def rollouts_on(executor: str, scheduler=None, rows: int = 1):
+    """The rollouts of an :class:`Evaluator` on ``executor``: ``local`` (:func:`local_rollouts`)
+    or ``dask`` (:class:`DaskRollouts` of ``rows`` rows per task on the client of
+    :func:`~pmlum_jax.cluster.dask_client`, closed at the end)."""
+    if executor == "local":
+        yield local_rollouts
+        return
+    from .cluster import dask_client
+
+    client, cluster = dask_client(scheduler)
+    try:
+        yield DaskRollouts(client, int(rows))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
 class Evaluator:
     """Runs (row, parameter) pairs through :func:`rollout_batch` in calls of one fixed shape
-    (``batch`` rows, the last call padded), so one compile serves a whole study."""
+    (``batch`` rows, the last call padded), so one compile serves a whole study. ``rollouts``
+    runs a run's calls: :func:`local_rollouts` (default) or :class:`DaskRollouts`."""
 
-    def __init__(self, space: Space, batch: int, n_steps: int):
+    def __init__(self, space: Space, batch: int, n_steps: int, rollouts=local_rollouts):
         self.space, self.batch, self.n_steps = space, int(batch), int(n_steps)
+        self.execute = rollouts
         self.rollouts = 0  # rows run, padding excluded
         self.seconds = 0.0
 
@@ -316,18 +371,18 @@ class Evaluator:
     def run(self, pool: Pool, idx, X=None) -> dict:
         """Metrics (NumPy) of rows ``idx`` with parameters ``X`` (rows of parameter values)."""
         idx = np.asarray(idx)
-        out = []
+        calls = []
         t0 = time.perf_counter()
         for s in range(0, len(idx), self.batch):
             part = idx[s : s + self.batch]
             n = len(part)
             pad = np.concatenate([np.arange(n), np.full(self.batch - n, n - 1)])
             Xp = None if X is None else np.asarray(X)[s : s + self.batch][pad]
-            met = rollout_batch(self.scenario(pool, part[pad], Xp), self.n_steps)
-            out.append({k: np.asarray(a)[:n] for k, a in met.items()})
-            self.rollouts += n
+            calls.append(self.scenario(pool, part[pad], Xp))
+        out = self.execute(calls, self.n_steps)
+        self.rollouts += len(idx)
         self.seconds += time.perf_counter() - t0
-        return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+        return {k: np.concatenate([o[k] for o in out])[: len(idx)] for k in out[0]}
 
     def candidates(self, pool: Pool, idx, Z, obj: Objective) -> np.ndarray:
         """Mean score of each candidate ``Z[c]`` (normalised points) over the same rows ``idx``
@@ -825,6 +880,8 @@ def tune(
     out=None,
     progress: bool = True,
     command: str = "",
+    executor: str | None = None,
+    scheduler: str | None = None,
 ) -> dict:
     """Tune ``names`` on sweep ``definition`` with ``methods`` and compare on held-out rows.
 
@@ -835,9 +892,14 @@ def tune(
     checkpoint per method (a second call with the same arguments resumes from it); a folder
     another tuning run is writing to is refused at once (:data:`LOCK_NAME`). Ctrl-C
     writes the best parameters so far to ``tuned.toml``, marked interrupted, and re-raises.
+    ``executor``, ``scheduler``: where the rollouts run (:func:`~pmlum_jax.cluster.executor_of`;
+    on Dask each candidate of an iteration is a task, :class:`DaskRollouts`), with the local
+    run's result bit for bit.
     """
+    from .cluster import executor_of
     from .sweep import load_definition
 
+    executor = executor_of(executor, scheduler)
     s = settings or Settings()
     s.check()
     d = load_definition(definition)
@@ -856,14 +918,15 @@ def tune(
     space = make_space(d, names, ranges, train)
     valid, held = Pool.draw(d, s.check_rows, d.seed + 2), Pool.draw(d, held_out_rows, d.seed + 3)
     pools = dict(train=train, valid=valid, held=held)
-    ev = Evaluator(space, s.batch, d.run.n_steps)
     key = run_key(d, space, s, held_out_rows=held_out_rows, tau_max=tau_max, w_tau=w_tau, w_fail=w_fail)
     fp = fingerprint(key)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
     # one run at a time writes a folder and its checkpoints
-    with contextlib.nullcontext() if out is None else folder_lock(out, LOCK_NAME, "tuning run"):
+    lock = contextlib.nullcontext() if out is None else folder_lock(out, LOCK_NAME, "tuning run")
+    with lock, rollouts_on(executor, scheduler, s.rows) as rollouts:
+        ev = Evaluator(space, s.batch, d.run.n_steps, rollouts)
         if out is not None:
             stamp = out / "run.json"
             if stamp.exists() and _stamp_fingerprint(stamp) != fp:

@@ -19,6 +19,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
+from pmlum_jax import cluster
 from pmlum_jax.cli import main
 from pmlum_jax.errors import UserError
 from pmlum_jax.io import folder_lock
@@ -226,7 +227,7 @@ def _garbage_server():
 
 
 def test_dask_scheduler_that_does_not_answer_is_one_line(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(sweep_run, "DASK_CONNECT_TIMEOUT", 1.0)
+    monkeypatch.setattr(cluster, "DASK_CONNECT_TIMEOUT", 1.0)
     path = sweep_file(tmp_path)
     srv = _garbage_server()
     closed = socket.socket()

@@ -25,7 +25,7 @@ def register(sub):
         "or a short timing of each)",
     )
     p.add_argument("--chunk-size", type=int, help="rows per compiled call (default from the file)")
-    p.add_argument("--executor", default="local", choices=("local", "dask"))
+    p.add_argument("--executor", choices=("local", "dask"), help="local (default) or dask (a LocalCluster)")
     p.add_argument("--scheduler", help="address of a dask.distributed scheduler (implies --executor dask)")
     p.add_argument(
         "--overwrite",

@@ -6,6 +6,7 @@ import shlex
 import sys
 import time
 
+from ..cluster import executor_of
 from ..errors import UserError
 from ..io import new_out_dir, prepare_out_dir
 
@@ -36,6 +37,7 @@ def check_args(a):
 
     s = _settings(a)
     s.check()
+    executor_of(a.executor, a.scheduler)
     if a.held_out_rows < 1:
         raise UserError(f"'--held-out-rows' must be an integer >= 1, got {a.held_out_rows}")
     if a.tau_max is not None and not (math.isfinite(a.tau_max) and a.tau_max > 0):
@@ -74,6 +76,8 @@ def cmd_tune(a):
             out=out,
             progress=not a.no_progress,
             command=command,
+            executor=a.executor,
+            scheduler=a.scheduler,
         )
     except KeyboardInterrupt:
         toml = out / "tuned.toml"
@@ -134,4 +138,11 @@ def register(sub):
     s.add_argument("--seed", type=int, default=0, help="seed of the directions and the minibatches")
     s.add_argument("--out", help="output folder (default: a new folder under results/); resumes a run there")
     s.add_argument("--no-progress", action="store_true")
+    s.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        help="local (default) or dask: each iteration's candidates are tasks on a Dask LocalCluster; the "
+        "result is the local run's, bit for bit",
+    )
+    s.add_argument("--scheduler", help="address of a dask.distributed scheduler (implies --executor dask)")
     s.set_defaults(func=cmd_tune)

@@ -17,8 +17,6 @@ are allowed). A lock file (:data:`LOCK_NAME`) keeps a second sweep out of a fold
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures
 import json
 import math
 import os
@@ -32,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
+from ..cluster import dask_client, executor_of
 from ..errors import UserError
 from ..io import folder_lock, lock_held
 from ..simulation import STATUSES, rollout_batch
@@ -61,7 +60,6 @@ SWEEP_OVERHEAD_S = 0.1  # a sweep's own work besides its chunks: manifest, versi
 LAYOUT = "balanced"  # how rows are cut into chunks (plan_chunks); a result folder records it
 LOCK_NAME = ".sweep.lock"  # in a result folder: held (an OS file lock) while a sweep writes there
 META_KEY = b"pmlum_jax"  # a chunk file's Parquet key-value metadata: definition hash, chunk, rows
-DASK_CONNECT_TIMEOUT = 10.0  # seconds a Dask scheduler has to answer (--scheduler)
 
 
 def run_chunk(d: SweepDefinition, rows: pd.DataFrame, size: int | None = None) -> pd.DataFrame:
@@ -248,7 +246,7 @@ def run_sweep(
     *,
     chunk_size=None,
     scheduler=None,
-    executor="local",
+    executor=None,
     overwrite=False,
     progress=True,
     max_bytes=None,
@@ -259,7 +257,8 @@ def run_sweep(
     (see :func:`load_definition`; ``max_bytes`` bounds its size there). out: result folder
     (``None``: keep everything in memory). executor: ``local`` (in-process) or ``dask``
     (``scheduler`` an address of a running ``dask.distributed`` scheduler, or ``None`` to
-    start a ``LocalCluster``). A folder holding chunks of a different definition (by its
+    start a ``LocalCluster``); ``None``: ``dask`` with a scheduler, else ``local``
+    (:func:`~pmlum_jax.cluster.executor_of`). A folder holding chunks of a different definition (by its
     manifest or by the hash each chunk records), chunks with other rows than the definition
     assigns them, or chunks of a pmlum_jax that recorded no hash, is refused unless
     ``overwrite`` (its chunks are then deleted); a folder another sweep is writing to is
@@ -270,10 +269,7 @@ def run_sweep(
         if int(chunk_size) < 1:
             raise UserError(f"'--chunk-size' must be >= 1, got {chunk_size}")
         d = d.with_run(chunk_size=int(chunk_size))
-    if executor not in ("local", "dask"):
-        raise UserError(f"'executor' must be local or dask, got {executor!r}")
-    if scheduler is not None:
-        executor = "dask"
+    executor = executor_of(executor, scheduler)
     if out is None:
         return _run(d, None, executor, scheduler, overwrite, progress)
     out = Path(out)
@@ -325,7 +321,7 @@ def _run(d: SweepDefinition, out: Path | None, executor, scheduler, overwrite, p
         _prepare_folder(d, out, chunks, overwrite)
     client = cluster = None
     if executor == "dask":
-        client, cluster = _dask_client(scheduler)
+        client, cluster = dask_client(scheduler)
     try:
         if out is not None:
             (out / "chunks").mkdir(parents=True, exist_ok=True)
@@ -396,61 +392,6 @@ def _run(d: SweepDefinition, out: Path | None, executor, scheduler, overwrite, p
     )
     _write_json(manifest, out / "manifest.json")
     return _load(out, manifest, d, chunks)[0]
-
-
-def _dask_client(scheduler):
-    """A ``dask.distributed`` client of ``scheduler`` (an address; ``None``: a new
-    ``LocalCluster``) and the cluster it started, or a one-line :class:`UserError` when no
-    scheduler answers there within :data:`DASK_CONNECT_TIMEOUT` (whatever answers instead).
-
-    The client is ``distributed``'s default one while it is open (``as_completed`` looks the
-    default up). The scheduler is asked who it is before the client is built: a client whose
-    connection failed would hold the interpreter's exit for twice the timeout, then print a
-    ``TimeoutError``."""
-    import logging
-
-    from dask.distributed import Client, LocalCluster
-
-    if scheduler is None:
-        cluster = LocalCluster(
-            n_workers=min(2, os.cpu_count() or 1), threads_per_worker=1, processes=True, dashboard_address=None
-        )
-        return Client(cluster), cluster
-    quiet = [logging.getLogger(n) for n in ("distributed", "tornado", "asyncio")]
-    levels = [q.level for q in quiet]
-    for q in quiet:
-        q.setLevel(logging.CRITICAL + 1)  # a failed connect logs tracebacks of its own
-    try:
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # its own event loop, beside any running one
-            kind = pool.submit(asyncio.run, _identity(scheduler)).result().get("type")
-        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT) if kind == "Scheduler" else None
-    except Exception as e:  # OSError, TimeoutError, and whatever a foreign server's bytes raise
-        msg = " ".join(str(e).split())[:200] or "no reason given"
-        raise UserError(
-            f"--scheduler {scheduler}: could not connect to a Dask scheduler there "
-            f"({type(e).__name__}: {msg}; waited at most {DASK_CONNECT_TIMEOUT:g} s)"
-        ) from None
-    finally:
-        for q, level in zip(quiet, levels):
-            q.setLevel(level)
-    if client is None:
-        raise UserError(f"--scheduler {scheduler}: a Dask {kind} answers there, not a scheduler")
-    return client, None
-
-
-async def _identity(address) -> dict:
-    """What the ``distributed`` server at ``address`` says it is (``type``: ``Scheduler``, ...),
-    asked with the security settings (TLS) a client would use."""
-    from distributed.comm import connect
-    from distributed.security import Security
-
-    comm = await connect(address, timeout=DASK_CONNECT_TIMEOUT, **Security().get_connection_args("client"))
-    try:
-        await comm.write({"op": "identity", "reply": True})
-        reply = await asyncio.wait_for(comm.read(), DASK_CONNECT_TIMEOUT)
-    finally:
-        comm.abort()
-    return reply if isinstance(reply, dict) else {"type": type(reply).__name__}
 
 
 def _run_dask(client, d, rows, chunks, pending, finish):
