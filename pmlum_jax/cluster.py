@@ -85,5 +85,13 @@ async def _identity(address) -> dict:
 def dask_map(client, fn, items, **kwargs) -> list:
     """``[fn(x, **kwargs) for x in items]`` as tasks of ``client``, in the order of ``items``.
     A task whose worker is lost is run again on another (Dask's own retry), so ``fn`` must be
-    pure: the same input gives the same result wherever it runs."""
-    return client.gather(client.map(fn, items, pure=False, **kwargs))
+    pure: the same input gives the same result wherever it runs. Ctrl-C or SIGTERM while it
+    waits stops it with nothing printed."""
+    from dask.distributed import as_completed
+
+    futures = client.map(fn, items, pure=False, **kwargs)
+    place = {fut.key: i for i, fut in enumerate(futures)}
+    out = [None] * len(futures)
+    for fut in as_completed(futures):  # not client.gather: interrupted, it leaves tasks that print tracebacks
+        out[place[fut.key]] = fut.result()
+    return out

@@ -284,7 +284,7 @@ def test_tuning_survives_a_worker_killed_mid_iteration(cluster, local, tuned_loc
     _assert_same_run(_written(tmp_path / "o"), tuned_locally)
 
 
-@pytest.mark.slow  # a LocalCluster of its own, its workers' start and compile, the new worker's (about 40 s)
+@pytest.mark.slow  # a LocalCluster of its own: its start, its workers' compile, the new worker's (20 s here)
 def test_tuning_on_a_local_cluster_survives_a_killed_worker(local, tuned_locally, tmp_path):
     """A ``LocalCluster``'s worker killed: its nanny starts a new one, which the run uses too."""
     from dask.distributed import Client, LocalCluster
@@ -295,6 +295,37 @@ def test_tuning_on_a_local_cluster_survives_a_killed_worker(local, tuned_locally
     ):
         assert _tune_killing_a_worker(c, lc.scheduler_address, local[0], tmp_path / "o") < ITERS
     _assert_same_run(_written(tmp_path / "o"), tuned_locally)
+
+
+def test_tuning_on_dask_stops_on_sigterm_in_one_line_and_resumes(cluster, local, tuned_locally, tmp_path):
+    """SIGTERM while the run waits for an iteration's tasks: exit 143, one line, the best so far
+    written (an interrupted ``client.gather`` printed the tracebacks of its pending tasks); the
+    same command resumes and ends where the local run does."""
+    out = tmp_path / "o"
+    args = _tune(local[0], out, "--scheduler", cluster[0])
+    run = subprocess.Popen(
+        [sys.executable, "-m", "pmlum_jax", *args],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + START_S
+        while not (out / "checkpoint_es.pkl").exists():  # the start's check is done: iterations run
+            assert run.poll() is None, f"the run ended before its first checkpoint: {run.communicate()}"
+            assert time.monotonic() < deadline, "no checkpoint"
+            time.sleep(0.01)
+        run.send_signal(signal.SIGTERM)
+        stderr = run.communicate(timeout=60)[1]
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    assert run.returncode == 143 and stderr.count("\n") == 1, stderr
+    assert stderr.startswith("pmlum: terminated: best parameters so far in "), stderr
+    assert main(args) == 0
+    _assert_same_run(_written(out), tuned_locally)
 
 
 def test_tuning_refuses_an_address_without_a_scheduler(cluster, local, tmp_path, capsys):
@@ -325,7 +356,7 @@ def test_executor_local_with_a_scheduler_is_one_line(command, local, tmp_path, c
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.slow  # a LocalCluster of its own and its workers' compile (about 30 s)
+@pytest.mark.slow  # a LocalCluster of its own, started by the run, and its workers' compile (15 s here)
 def test_tuning_on_a_local_cluster_equals_the_local_run(local, tuned_locally, tmp_path):
     assert main(_tune(local[0], tmp_path / "o", "--executor", "dask")) == 0
     _assert_same_run(_written(tmp_path / "o"), tuned_locally)
