@@ -156,7 +156,7 @@ def _robust(t_final=40.0, **kw):
     return pj.simulate(scn, t_final)
 
 
-@pytest.mark.parametrize("period", [0.0, 0.05])
+@pytest.mark.parametrize("period", [pytest.param(0.0, marks=pytest.mark.slow), 0.05])
 def test_saturation_never_lets_the_torque_exceed_the_limit(period):
     free = _robust(control_period=period, hardware=True)
     limit = 0.5 * free.metrics["max_abs_tau"]
@@ -169,6 +169,7 @@ def test_saturation_never_lets_the_torque_exceed_the_limit(period):
         assert set(np.flatnonzero(steps) % 5) == {4}
 
 
+@pytest.mark.slow  # two compiles of 150 s horizons (~15 s)
 def test_the_hardware_loop_with_every_option_off_is_the_ideal_loop():
     """The loop of pmlum_jax.loop forced on, every option off and continuous, against the
     ideal loop (hw None): the same physics through other code, to rounding."""
@@ -207,6 +208,7 @@ def test_every_option_off_gives_the_shipped_sweeps_bits_of_before(name):
     _off_bits(name, {p.name: p.default for p in loop.HARDWARE})
 
 
+@pytest.mark.slow  # three shapes of the sampled loop compiled (~30 s)
 def test_a_noisy_row_replays_bit_for_bit_alone_and_in_any_chunking(tmp_path):
     from pmlum_jax.sweep import rerun_row, run_sweep
 
