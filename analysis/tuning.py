@@ -11,9 +11,11 @@ Writes ``tuning.md`` and ``tuning/`` (figures, CSVs and the parameter files
 are checkpointed under ``results/analysis/tuning`` (a re-run with the same definitions and
 settings resumes).
 
-    python -m analysis.tuning [--quick] [--out DIR] [--figures]
+    python -m analysis.tuning [--quick] [--out DIR] [--figures | --model-error-grid]
 
 ``--figures`` redraws the figures from the tables already in the output folder, without a rollout.
+``--model-error-grid`` runs only :func:`model_error_grid` (the defaults, the mean-tuned and the
+risk-aware file against the model-error level) and replaces its section of the page in place.
 """
 
 from __future__ import annotations
@@ -25,9 +27,10 @@ import pandas as pd
 
 from pmlum_jax import tuning as T
 from pmlum_jax.cases import PAPER, paper_case
-from pmlum_jax.sweep import load_definition
+from pmlum_jax.stats import wilson_interval
+from pmlum_jax.sweep import load_definition, read_params, read_toml, run_sweep
 
-from ._common import RESULTS, SWEEPS, Timer, cpu, fmt, footer, machine_line, md, out_dir, parser, save
+from ._common import DOCS, RESULTS, ROOT, SWEEPS, Timer, cpu, fmt, footer, machine_line, md, out_dir, parser, save
 
 NAME = "tuning"
 MC = dict(
@@ -268,6 +271,253 @@ def verify_preset(preset: str, run: dict, space, points: list, batch: int) -> li
     return out
 
 
+# --- success against the model-error level ---------------------------------------------------
+
+GRID_LEVELS = (-0.3, -0.2, -0.15, -0.1, 0.0, 0.1, 0.15, 0.2, 0.3)
+GRID_SEEDS = (7, 8, 9)  # a tuning run on the file draws its rows with seeds 1 to 5
+GRID_FILES = {  # label -> parameter file; None: the defaults (the robust profile)
+    "defaults": None,
+    "mean-tuned": DOCS / "tuning" / "mc_aap1_robust.toml",
+    "risk-aware": DOCS / "tuning" / "mc_aap1_robust_risk.toml",
+}
+GRID_MARK = ("<!-- model-error grid: python -m analysis.tuning --model-error-grid -->", "<!-- /model-error grid -->")
+GRID_ANCHOR = "## The paper's 12 cases"  # a page without the section gets it before this heading
+HELD_OUT = "held-out"
+
+
+def grid_definition(levels, rows_per_level: int, seed: int, base=None, run=None) -> dict:
+    """sweeps/mc_aap1_robust.toml with its model_error axis the grid ``levels``, enough draws per
+    grid point for ``rows_per_level`` rows per level, drawn with ``seed``; ``base``: entries
+    replacing its ``[base]`` ones (a parameter file's); ``run``: ``[run]`` entries replaced."""
+    raw = read_toml(SWEEPS / "mc_aap1_robust.toml")
+    raw["axes"]["model_error"] = {"values": [float(x) for x in levels]}
+    others = [len(ax["values"]) for k, ax in raw["axes"].items() if "values" in ax and k != "model_error"]
+    raw.update(seed=int(seed), base=dict(raw["base"], **(base or {})))
+    raw["run"] = dict(raw["run"], **(run or {}), samples=-(-int(rows_per_level) // int(np.prod(others))))
+    return raw
+
+
+def _held_out(base, run, n_rows: int) -> pd.DataFrame:
+    """The rows ``pmlum tune sweeps/mc_aap1_robust.toml`` holds out (``n_rows`` of seed + 3)."""
+    raw = read_toml(SWEEPS / "mc_aap1_robust.toml")
+    raw["run"] = dict(raw["run"], **(run or {}))
+    d = load_definition(raw, base)
+    df = run_sweep(T.reseeded(d, d.seed + 3, n_rows), progress=False)
+    return df[df["row"] < n_rows]
+
+
+def _success_rows(label: str, level: str, model_error: float, ok: np.ndarray, ok0: np.ndarray, seed) -> dict:
+    """Success of ``ok`` (converged per row) with its Wilson interval and range over ``seed``,
+    and against ``ok0`` (the defaults on the same rows): the gap in points, exact McNemar."""
+    from scipy.stats import binomtest
+
+    k, n = int(ok.sum()), len(ok)
+    lo, hi = wilson_interval(k, n)
+    per_seed = pd.Series(ok).groupby(np.asarray(seed)).mean()
+    gain, loss = int(np.sum(ok & ~ok0)), int(np.sum(~ok & ok0))
+    return dict(
+        setting=label,
+        level=level,
+        model_error=model_error,
+        n=n,
+        converged=k,
+        success=k / n,
+        ci_lo=lo,
+        ci_hi=hi,
+        seed_min=float(per_seed.min()),
+        seed_max=float(per_seed.max()),
+        vs_defaults=100 * (k - int(ok0.sum())) / n,
+        only_this=gain,
+        only_defaults=loss,
+        mcnemar_p=float(binomtest(gain, gain + loss).pvalue) if gain + loss else 1.0,
+    )
+
+
+def model_error_grid(
+    params_by_name: dict, levels=GRID_LEVELS, rows_per_level: int = 100, seeds=GRID_SEEDS, run=None, held_out_rows=1024
+) -> pd.DataFrame:
+    """Success of each parameter set (``{label: [base] entries}``, the defaults' ``None`` first)
+    on sweeps/mc_aap1_robust.toml with model_error at each of ``levels`` (``rows_per_level`` rows
+    per level for each of ``seeds``, rows no tuning run drew), through :func:`run_sweep`: pooled
+    over the seeds, Wilson 95 % interval, the range over the seeds, and against the defaults on
+    the same rows; the last level of each set, ``held-out``, is the tuning's ``held_out_rows``
+    held-out rows. One row per set and level."""
+    results = {}
+    for label, base in params_by_name.items():
+        grid = pd.concat(
+            [
+                run_sweep(grid_definition(levels, rows_per_level, seed, base, run), progress=False).assign(seed=seed)
+                for seed in seeds
+            ]
+        ).sort_values(["seed", "row"])
+        results[label] = (grid, _held_out(base, run, held_out_rows).sort_values("row").assign(seed=0))
+    ref = next(iter(results.values()))
+    out = []
+    for label, frames in results.items():
+        for df, df0, is_grid in zip(frames, ref, (True, False)):
+            ok, ok0 = (f["status"].eq("converged").to_numpy() for f in (df, df0))
+            if not is_grid:
+                out.append(_success_rows(label, HELD_OUT, math.nan, ok, ok0, df["seed"]))
+                continue
+            for v in levels:
+                at = np.isclose(df["model_error"].to_numpy(float), v)
+                out.append(_success_rows(label, f"{v:+g}" if v else "0", v, ok[at], ok0[at], df["seed"][at]))
+    return pd.DataFrame(out)
+
+
+def grid_figure(tab: pd.DataFrame):
+    """Success against the model-error level, one line per parameter set (Wilson 95 % bars),
+    with target (b)'s 95 % over [-0.2, +0.2] shaded."""
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import PercentFormatter
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
+    ax.fill_between([-0.2, 0.2], 0.95, 1.0, color="C2", alpha=0.12, lw=0, label=">= 95 % over [-0.2, +0.2]")
+    grid = tab[tab["level"] != HELD_OUT]
+    for i, (label, g) in enumerate(grid.groupby("setting", sort=False)):
+        x = g["model_error"].to_numpy() + 0.004 * (i - 1)  # side by side, so the bars do not hide each other
+        err = np.clip(np.vstack([g["success"] - g["ci_lo"], g["ci_hi"] - g["success"]]), 0, None)
+        color = "0.4" if i == 0 else f"C{i - 1}"
+        ax.errorbar(x, g["success"], yerr=err, fmt="o-", ms=4, capsize=3, color=color, label=label)
+    ax.set_ylim(0, 1.02)
+    ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+    ax.set_xlabel("model error (relative error of every inertial parameter)")
+    ax.set_ylabel("converge and hold")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower center")
+    ax.set_title("sweeps/mc_aap1_robust.toml, model error on a grid (95 % Wilson intervals)", fontsize=10)
+    return fig
+
+
+def _cell(r) -> str:
+    return f"{100 * r.success:.0f} % ({100 * r.ci_lo:.0f}-{100 * r.ci_hi:.0f})"
+
+
+def grid_section(tab: pd.DataFrame, files: dict, rows_per_level: int, seeds, seconds: float, quick=False) -> list[str]:
+    """The page's section on :func:`model_error_grid`'s table ``tab`` (``files``: label -> the
+    parameter file or None), between :data:`GRID_MARK`, with target (b) per tuned file."""
+    levels = list(dict.fromkeys(tab["level"]))
+    wide = pd.DataFrame(
+        [
+            dict(setting=label, **{lv: _cell(r) for lv, r in zip(g["level"], g.itertuples())})
+            for label, g in tab.groupby("setting", sort=False)
+        ]
+    )[["setting", *levels]]
+    where = "; ".join(
+        f"**{label}** {f'`{f.relative_to(ROOT)}`' if f else 'the robust profile'}" for label, f in files.items()
+    )
+    lines = [
+        GRID_MARK[0],
+        "## Success against the model-error level",
+        "",
+        f"The distribution of sweeps/mc_aap1_robust.toml with its model_error axis replaced by a grid: "
+        f"{rows_per_level} rows per level for each of the seeds {', '.join(map(str, seeds))} (rows no tuning run "
+        f"drew: `pmlum tune` on the file draws with seeds 1 to 5), {rows_per_level * len(seeds)} rows per level "
+        "in all, the same rows for every parameter set, through `run_sweep`; the last column is the study's "
+        f"{int(tab.loc[tab['level'] == HELD_OUT, 'n'].iloc[0])} held-out rows (seed 3, model error uniform in "
+        f"+-0.1). The parameter sets: {where}. Each cell: success (Wilson 95 % interval), in per cent. "
+        f"Written by `python -m analysis.tuning --model-error-grid{' --quick' if quick else ''}` in {seconds:.0f} s "
+        f"({machine_line()})." + (" **Quick mode: a smoke test; the numbers mean nothing.**" if quick else ""),
+        "",
+        md(wide),
+        "",
+        "![success against the model-error level](tuning/model_error_grid.png)",
+        "",
+    ]
+    lines += _grid_targets(tab, list(files))
+    lines += ["", "The table: [model_error_grid.csv](tuning/model_error_grid.csv).", "", GRID_MARK[1]]
+    return lines
+
+
+def _ok(x: bool) -> str:
+    return "met" if x else "**not met**"
+
+
+def _grid_targets(tab: pd.DataFrame, labels: list) -> list[str]:
+    """Issue 26's targets in words: (a) for the defaults (``labels[0]``; >= 95 % over [-0.2,
+    +0.2], >= 80 % beyond), (b) for each tuned set (no level more than 5 points below the
+    defaults, >= 95 % over [-0.2, +0.2], >= 99 % held out); point estimates."""
+    grid = tab[tab["level"] != HELD_OUT].reset_index(drop=True)
+    inner = grid["model_error"].abs() <= 0.2 + 1e-9
+    d_in, d_out = grid[inner & (grid["setting"] == labels[0])], grid[~inner & (grid["setting"] == labels[0])]
+    low = d_in.loc[d_in["success"].idxmin()]
+    beyond = ", ".join(f"{r.level}: {100 * r.success:.1f} %" for r in d_out.itertuples())
+    lines = [
+        f"- **{labels[0]}**, target (a) (>= 95 % at every level in [-0.2, +0.2], >= 80 % at -0.3 and +0.3): "
+        f"{_ok(low['success'] >= 0.95 and (d_out['success'] >= 0.8).all())}; lowest in [-0.2, +0.2] "
+        f"{100 * low['success']:.1f} % at {low['level']}" + (f"; {beyond}" if beyond else "") + "."
+    ]
+    for label in labels[1:]:
+        g, g_in = grid[grid["setting"] == label], grid[inner & (grid["setting"] == label)]
+        worst, low = g.loc[g["vs_defaults"].idxmin()], g_in.loc[g_in["success"].idxmin()]
+        held = tab[(tab["setting"] == label) & (tab["level"] == HELD_OUT)].iloc[0]
+        checks = worst["vs_defaults"] >= -5, low["success"] >= 0.95, held["success"] >= 0.99
+        lines.append(
+            f"- **{label}**, target (b): {_ok(all(checks))}. No level more than 5 points below the defaults: "
+            f"{_ok(checks[0])} (its largest gap {worst['vs_defaults']:+.1f} points, at {worst['level']}: "
+            f"{int(worst['only_this'])} rows gained, {int(worst['only_defaults'])} lost, McNemar p = "
+            f"{_p(worst['mcnemar_p'])}); >= 95 % in [-0.2, +0.2]: {_ok(checks[1])} (lowest {100 * low['success']:.1f} "
+            f"% at {low['level']}); >= 99 % held out: {_ok(checks[2])} ({int(held['converged'])} / {int(held['n'])}, "
+            f"{100 * held['success']:.1f} %)."
+        )
+    return lines
+
+
+def splice_grid(page: str, section: str) -> str:
+    """``page`` with its model-error-grid ``section`` replaced in place, else inserted before
+    :data:`GRID_ANCHOR` (or appended)."""
+    if GRID_MARK[0] in page:
+        head, rest = page.split(GRID_MARK[0], 1)
+        return head + section + rest.split(GRID_MARK[1], 1)[1]
+    if GRID_ANCHOR in page:
+        head, rest = page.split(GRID_ANCHOR, 1)
+        return head + section + "\n\n" + GRID_ANCHOR + rest
+    return page.rstrip("\n") + "\n\n" + section + "\n"
+
+
+def grid_of(page: str) -> str | None:
+    """The model-error-grid section of ``page`` (markers included), None if it has none."""
+    if GRID_MARK[0] not in page:
+        return None
+    return GRID_MARK[0] + page.split(GRID_MARK[0], 1)[1].split(GRID_MARK[1], 1)[0] + GRID_MARK[1]
+
+
+def write_page(path, text: str):
+    """``text`` to the page ``path``, with the model-error-grid section the page had (the grid
+    is run by ``--model-error-grid`` alone)."""
+    kept = grid_of(path.read_text()) if path.exists() else None
+    path.write_text(text if kept is None else splice_grid(text, kept))
+
+
+def grid_main(out, quick: bool) -> pd.DataFrame:
+    """``--model-error-grid``: the table, figure and page section of :func:`model_error_grid` for
+    the parameter files of :data:`GRID_FILES` there are."""
+    clock = Timer()
+    files = {}
+    for label, f in GRID_FILES.items():
+        if f is None or f.exists():
+            files[label] = f
+        else:
+            print(f"model-error grid: {label} left out: {f} does not exist")
+    params = {label: None if f is None else read_params(f) for label, f in files.items()}
+    if quick:
+        kw = dict(
+            levels=(-0.1, 0.0, 0.1), rows_per_level=4, seeds=(7,), run=dict(dt=0.05, t_final=20.0), held_out_rows=8
+        )
+    else:
+        kw = dict(levels=GRID_LEVELS, rows_per_level=100, seeds=GRID_SEEDS, held_out_rows=1024)
+    tab = model_error_grid(params, **kw)
+    d_out = out / NAME
+    d_out.mkdir(exist_ok=True)
+    tab.to_csv(d_out / "model_error_grid.csv", index=False)
+    save(grid_figure(tab), d_out / "model_error_grid.png")
+    section = "\n".join(grid_section(tab, files, kw["rows_per_level"], kw["seeds"], clock(), quick))
+    page = out / f"{NAME}.md"
+    page.write_text(splice_grid(page.read_text() if page.exists() else "# Tuning the robust profile\n", section))
+    print(section)
+    return tab
+
+
 # --- the page --------------------------------------------------------------------------------
 
 
@@ -278,8 +528,15 @@ def _p(x) -> str:
 def main(argv=None) -> dict:
     p = parser(__doc__)
     p.add_argument("--figures", action="store_true", help="only redraw the figures from the tables already written")
+    p.add_argument(
+        "--model-error-grid",
+        action="store_true",
+        help="only success against the model-error level: its section, in place",
+    )
     a = p.parse_args(argv)
     out = out_dir(a)
+    if a.model_error_grid:
+        return {"grid": grid_main(out, a.quick)}
     d_out = out / NAME
     d_out.mkdir(exist_ok=True)
     s = settings(a.quick)
@@ -331,8 +588,6 @@ def main(argv=None) -> dict:
         first.reset_index().to_csv(d_out / "comparison_first_run.csv", index=False)
     shipped = None
     if not a.quick:  # the shipped sweep's own rows (seed 0) with the ES result, through the sweep engine
-        from pmlum_jax.sweep import run_sweep
-
         shipped = run_sweep(load_definition(mc["sweep"], res["values"]["es"]), progress=False)
     es = traces[0]
     info = dict(sweep="sweeps/mc_aap1_robust.toml", name=d.name, profile="robust", method="es", status="complete")
@@ -386,7 +641,7 @@ def main(argv=None) -> dict:
 
     lines = _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_paper, shipped)
     lines += footer(NAME, a.quick, clock())
-    (out / f"{NAME}.md").write_text("\n".join(lines))
+    write_page(out / f"{NAME}.md", "\n".join(lines))
     print(f"wrote {out / (NAME + '.md')} and {d_out}/ in {clock():.0f} s")
     return dict(result=res, table=tab, sensitivity=sens, paper=ptab, page=out / f"{NAME}.md")
 

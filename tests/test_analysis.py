@@ -277,3 +277,38 @@ def test_the_hardware_section_of_the_performance_page_is_replaced_in_place():
     assert page.startswith("# Performance\n\nbody\n") and HARDWARE_MARK[0] in page and "| a " in page
     again = splice_hardware(page + "\ntail\n", t2)
     assert again.count(HARDWARE_MARK[0]) == 1 and "| b " in again and "| a " not in again and again.endswith("tail\n")
+
+
+def test_the_model_error_grid_section_is_replaced_in_place_and_kept_by_a_full_run(tmp_path):
+    from analysis.tuning import GRID_ANCHOR, GRID_MARK, grid_of, splice_grid, write_page
+
+    one, two = (f"{GRID_MARK[0]}\n## Grid\n\n{x}\n{GRID_MARK[1]}" for x in ("first", "second"))
+    page = splice_grid(f"# Tuning\n\nbody\n\n{GRID_ANCHOR}\n\ntail\n", one)
+    assert page.startswith("# Tuning\n\nbody\n\n" + GRID_MARK[0]) and page.endswith(f"{GRID_ANCHOR}\n\ntail\n")
+    again = splice_grid(page, two)
+    assert again.count(GRID_MARK[0]) == 1 and "second" in again and "first" not in again
+    assert again.replace(two, one) == page and grid_of(again) == two
+    assert splice_grid("# Other\n", one) == f"# Other\n\n{one}\n" and grid_of("# Other\n") is None
+    path = tmp_path / "tuning.md"
+    path.write_text(again)
+    write_page(path, f"# Tuning, rewritten\n\n{GRID_ANCHOR}\n")  # what a full run of the page does
+    assert path.read_text() == f"# Tuning, rewritten\n\n{two}\n\n{GRID_ANCHOR}\n"
+
+
+def test_model_error_grid_quick(tmp_path):
+    from analysis import tuning
+
+    (tmp_path / "tuning.md").write_text(f"# Tuning\n\nbody\n\n{tuning.GRID_ANCHOR}\n\ntail\n")
+    tab = tuning.main(["--model-error-grid", "--quick", "--out", str(tmp_path)])["grid"]
+    labels = [k for k, f in tuning.GRID_FILES.items() if f is None or f.exists()]
+    assert list(dict.fromkeys(tab["setting"])) == labels
+    assert list(tab["level"]) == ["-0.1", "0", "+0.1", "held-out"] * len(labels)
+    assert list(tab["n"]) == [4, 4, 4, 8] * len(labels)
+    assert ((tab["success"] >= tab["ci_lo"]) & (tab["success"] <= tab["ci_hi"])).all()
+    assert (tab.loc[tab["setting"] == "defaults", "vs_defaults"] == 0).all()
+    assert pd.read_csv(tmp_path / "tuning" / "model_error_grid.csv").shape == tab.shape
+    text = _page(tmp_path / "tuning.md")
+    assert text.startswith("# Tuning\n\nbody\n\n") and text.endswith(f"{tuning.GRID_ANCHOR}\n\ntail\n")
+    assert text.count("## Success against the model-error level") == 1
+    assert all(f"**{label}**" in text for label in labels)
+    _image(tmp_path / "tuning" / "model_error_grid.png")
