@@ -403,9 +403,7 @@ def grid_section(tab: pd.DataFrame, files: dict, rows_per_level: int, seeds, sec
             for label, g in tab.groupby("setting", sort=False)
         ]
     )[["setting", *levels]]
-    where = "; ".join(
-        f"**{label}** {f'`{f.relative_to(ROOT)}`' if f else 'the robust profile'}" for label, f in files.items()
-    )
+    where = "; ".join(f"**{label}** {_provenance(f)}" for label, f in files.items())
     lines = [
         GRID_MARK[0],
         "## Success against the model-error level",
@@ -425,8 +423,65 @@ def grid_section(tab: pd.DataFrame, files: dict, rows_per_level: int, seeds, sec
         "",
     ]
     lines += _grid_targets(tab, list(files))
+    if not quick and "risk-aware" in files:
+        lines += ["", GRID_HISTORY] + (["", text] if (text := _risk_tune_text()) else [])
     lines += ["", "The table: [model_error_grid.csv](tuning/model_error_grid.csv).", "", GRID_MARK[1]]
     return lines
+
+
+GRID_HISTORY = (  # how the risk-aware file was found: the runs before it (measured, not re-run by this script)
+    "How the risk-aware file was found: three runs of `pmlum tune sweeps/mc_aap1_robust.toml --tune P D e1 e2 eta1 "
+    "eta2 approach_v A_max --widen model_error=-0.3:0.3 --shift model_error=-0.3:0.3` at the shipped run's budget "
+    "(100 iterations of 64 rows x 8 candidates, validation 512 rows every 10), on this 2-core machine shared with "
+    "other work. (1) `--objective cvar:0.2` with the mean-tuned file's torque term (`--tau-max 3.75 --w-tau 10`), "
+    "stopped after 68 iterations: about a fifth of the widened rows fail whatever the candidate (the defaults "
+    "fail every row at -0.3), so the worst 20 % of a minibatch are failures and the objective ranks only their "
+    "failure grades and torque; the training objective stayed at 3.30-3.31 (means over blocks of 10 iterations "
+    "after the first) and the validation objective rose from 1.32 at the start to 1.76, 1.80, 2.36, 2.55 and 2.46 "
+    "(iterations 10-50): the run would have returned the defaults. (2) `--objective cvar:0.5`, the same torque "
+    "term, stopped after 59 iterations: the torque excess is unbounded, and widened rows with a very large peak "
+    "torque drove the steps (the mean objective of iterations 10-19 was 272, where a row without torque excess "
+    "scores at most 7); validation 0.86 at the start, 1.01-1.06 after. (3) `--objective cvar:0.5 --w-tau 0`, "
+    "the file shipped as `mc_aap1_robust_risk.toml`: 100 iterations, the best validation check at iteration 60."
+)
+
+
+def _risk_tune_text() -> str | None:
+    """The risk-aware file's own tuning run in words, from the tables it wrote (copied to
+    ``docs/tuning/risk_*.csv``), None where they are not there."""
+    paths = [DOCS / "tuning" / f"risk_{n}.csv" for n in ("comparison", "ood", "bias")]
+    if not all(f.exists() for f in paths):
+        return None
+    cmp, ood, bias = (pd.read_csv(f).set_index(k) for f, k in zip(paths, ("setting", "setting", "method")))
+    d0, es, o0, o1, b = cmp.loc["defaults"], cmp.loc["es"], ood.loc["defaults"], ood.loc["es"], bias.loc["es"]
+    return (
+        "Its run's own tables ([risk_comparison.csv](tuning/risk_comparison.csv), "
+        f"[risk_ood.csv](tuning/risk_ood.csv), [risk_bias.csv](tuning/risk_bias.csv); tuning {fmt(es['wall_s'])} s): "
+        f"on the study's {int(es['n'])} "
+        f"held-out rows {int(es['converged'])} converge ({100 * es['success']:.1f} %, [{100 * es['ci_lo']:.1f}, "
+        f"{100 * es['ci_hi']:.1f}] %) against the defaults' {int(d0['converged'])} ({100 * d0['success']:.1f} %; "
+        f"{int(es['only_this'])} rows gained, {int(es['only_defaults'])} lost, McNemar p = {_p(es['mcnemar_p'])}), "
+        f"median t_converged {fmt(es['t_conv_median'])} s against {fmt(d0['t_conv_median'])} s, p95 of max |tau| "
+        f"{fmt(es['tau_p95'])} N m against {fmt(d0['tau_p95'])} N m (no torque term: A_max "
+        f"{fmt(read_params(GRID_FILES['risk-aware'])['A_max'])} rad/s^2 against the defaults' 10). "
+        f"On {int(o1['shifted_n'])} shifted rows (model error uniform in [-0.3, 0.3)) "
+        f"{100 * o1['shifted_success']:.1f} % ([{100 * o1['shifted_ci_lo']:.1f}, {100 * o1['shifted_ci_hi']:.1f}] %) "
+        f"against the defaults' {100 * o0['shifted_success']:.1f} % ({int(o1['shifted_only_this'])} gained, "
+        f"{int(o1['shifted_only_defaults'])} lost, McNemar p = {_p(o1['shifted_mcnemar_p'])}). Simulation "
+        f"optimization bias ({b['objective']} on {int(b['fresh_rows'])} fresh widened rows minus on its "
+        f"{int(b['train_rows'])} training rows): {b['bias']:+.3f} ([{b['bias_ci_lo']:+.3f}, {b['bias_ci_hi']:+.3f}])."
+    )
+
+
+def _provenance(f) -> str:
+    """A parameter file in words: its path and, from its ``[tuning]`` table, how it was tuned."""
+    if f is None:
+        return "the robust profile"
+    t = read_toml(f).get("tuning", {})
+    return (
+        f"`{f.relative_to(ROOT)}` ({t.get('method', '?')}, objective {t.get('objective', 'mean')}, "
+        f"{t.get('iterations', '?')} iterations, training rows {t.get('training', 'of ' + t.get('sweep', '?'))})"
+    )
 
 
 def _ok(x: bool) -> str:
