@@ -295,6 +295,7 @@ def test_the_model_error_grid_section_is_replaced_in_place_and_kept_by_a_full_ru
     assert path.read_text() == f"# Tuning, rewritten\n\n{two}\n\n{GRID_ANCHOR}\n"
 
 
+@pytest.mark.slow  # ~16 s: a small grid of sweeps
 def test_model_error_grid_quick(tmp_path):
     from analysis import tuning
 

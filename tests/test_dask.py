@@ -182,6 +182,7 @@ def tuned_locally(local, tmp_path_factory):
     return _written(out)
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_sweep_on_an_external_scheduler_gives_the_local_rows(cluster, local):
     address, _ = cluster
     path, expected = local
@@ -191,6 +192,7 @@ def test_sweep_on_an_external_scheduler_gives_the_local_rows(cluster, local):
     assert _get_global_client() is None  # the sweep's client is closed, and no longer the default
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_sweep_from_inside_a_running_event_loop(cluster, local):
     """As in a notebook, whose event loop runs while a cell calls the sweep."""
     address, _ = cluster
@@ -202,11 +204,13 @@ def test_sweep_from_inside_a_running_event_loop(cluster, local):
     pd.testing.assert_frame_equal(asyncio.run(cell()), expected)
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_tuning_on_an_external_scheduler_equals_the_local_run(cluster, local, tuned_locally, tmp_path):
     assert main(_tune(local[0], tmp_path / "o", "--scheduler", cluster[0])) == 0
     _assert_same_run(_written(tmp_path / "o"), tuned_locally)
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_sweep_survives_a_worker_killed_mid_sweep(cluster, local, tmp_path):
     """The sweep runs as the command line does. The first worker the scheduler gives a chunk is
     stopped (SIGSTOP, so it can finish nothing); if the scheduler still counts a chunk on it,
@@ -264,6 +268,7 @@ def test_an_address_without_a_scheduler_is_one_line_and_exits_at_once(tmp_path):
     assert not (tmp_path / "o" / "manifest.json").exists()
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_a_worker_is_not_taken_for_a_scheduler(cluster, tmp_path, capsys):
     from dask.distributed import Client
 
@@ -276,6 +281,7 @@ def test_a_worker_is_not_taken_for_a_scheduler(cluster, tmp_path, capsys):
     assert err == f"pmlum: error: --scheduler {worker}: a Dask Worker answers there, not a scheduler\n"
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_tuning_survives_a_worker_killed_mid_iteration(cluster, local, tuned_locally, tmp_path):
     from dask.distributed import Client
 
@@ -297,6 +303,7 @@ def test_tuning_on_a_local_cluster_survives_a_killed_worker(local, tuned_locally
     _assert_same_run(_written(tmp_path / "o"), tuned_locally)
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_tuning_on_dask_stops_on_sigterm_in_one_line_and_resumes(cluster, local, tuned_locally, tmp_path):
     """SIGTERM while the run waits for an iteration's tasks: exit 143, one line, the best so far
     written (an interrupted ``client.gather`` printed the tracebacks of its pending tasks); the
@@ -328,6 +335,7 @@ def test_tuning_on_dask_stops_on_sigterm_in_one_line_and_resumes(cluster, local,
     _assert_same_run(_written(out), tuned_locally)
 
 
+@pytest.mark.slow  # the external cluster's processes (their start and compile: ~10 s)
 def test_tuning_refuses_an_address_without_a_scheduler(cluster, local, tmp_path, capsys):
     from dask.distributed import Client
 

@@ -135,6 +135,7 @@ def test_roa_takes_eta_from_the_profile_unless_given(argv, eta, tmp_path, capsys
     assert set(df["eta1"]) == {eta} and set(df["eta2"]) == {eta}
 
 
+@pytest.mark.slow  # rollouts and compiles of their own (~6-10 s)
 def test_a_row_that_blows_up_in_stage_1_ends_diverged():
     """The row as met: its plant 4.5 % lighter than the model, the loop pumps the PL up to
     276 rad/s and sends the links round (71 kN m), never reaching |qd| = 1e3 at this dt: it
@@ -159,6 +160,7 @@ def test_a_row_that_blows_up_in_stage_1_ends_diverged():
 # ----------------------------------------------------------------------------- report folders
 
 
+@pytest.mark.slow  # rollouts and compiles of their own (~6-10 s)
 def test_a_report_holds_only_its_own_files_after_the_sweep_changed(tmp_path, monkeypatch):
     """As after ``sweep --overwrite`` with other axes: the old axes' tables go, a user's file stays."""
     from pmlum_jax import report as R
@@ -288,6 +290,7 @@ uniform = [0.7, 0.9]
 """  # the shape of tests/test_tuning.py (batch 16, 2000 steps): one compile for both files
 
 
+@pytest.mark.slow  # rollouts and compiles of their own (~6-10 s)
 def test_tune_all_writes_the_best_methods_result_and_says_which(tmp_path, capsys):
     import pandas as pd
 
