@@ -92,10 +92,6 @@ class HwState(NamedTuple):
     qd_prev: jnp.ndarray
 
 
-def defaults() -> dict:
-    return {p.name: p.default for p in HARDWARE}
-
-
 def is_off(values: dict) -> bool:
     """Every option at its default (off) for every row (``values``: scalars or columns)."""
     return all(np.all(np.asarray(v, float) == float(BY_NAME[k].default)) for k, v in values.items())
@@ -227,7 +223,7 @@ def draws(hw: Hardware, k, first: int, count: int, noisy=True):
     """
 
     def draw():
-        key = jax.random.key_data(hw.key) if jnp.issubdtype(hw.key.dtype, jax.dtypes.prng_key) else hw.key
+        key = hw.key  # a legacy uint32 key (noise_key)
         j = jnp.arange(first, first + count, dtype=jnp.uint32)
         h = _mix(_mix(key[0] ^ jnp.asarray(k).astype(jnp.uint32)) ^ key[1] ^ (j * jnp.uint32(0x9E3779B9)))
         u = ((h >> 8).astype(jnp.float32) + 0.5) / 2**24  # in (0, 1)

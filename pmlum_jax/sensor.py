@@ -9,6 +9,7 @@ before (:func:`delayed`): a buffer of the last readings travels in the scan carr
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .params import Param, config_type
@@ -36,8 +37,6 @@ def measure(cfg: SensorCfg, q, qd, xi_q, xi_v):
 def delayed(buf, reading, delay):
     """``(buf, out)``: the buffer with ``reading`` pushed in front, and the reading of
     ``delay`` pushes before (``buf``: a pytree of arrays with a leading axis of slots)."""
-    import jax
-
     buf = jax.tree.map(lambda b, r: jnp.concatenate([r[None], b[:-1]]), buf, reading)
     idx = jnp.asarray(delay).astype(jnp.int32)
     return buf, jax.tree.map(lambda b: b[idx], buf)

@@ -420,7 +420,8 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
         arm, cp, c.steer, t, q_c, qd_c, scn.q_d, scn.dt, c.Mp_prev, approaching
     )
     if scn.hw is not None:  # the controller decides at its updates only
-        events = C.only_where(events, jax.vmap(loop.tick, (0, None))(scn.hw, k))
+        now = jax.vmap(loop.tick, (0, None))(scn.hw, k)
+        events = C.only_where(events, now)
     if APPROACH_LANES:  # the approach test on the rows that ask for it only
         no_push = (jnp.zeros_like(events.ask), jnp.zeros_like(events.v))
         push, dv = _on_event_lanes(
@@ -448,7 +449,7 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
         hw = scn.hw
         flags = flags._replace(
             continuous=_any(hw.period == 0),
-            sampled=_any(jax.vmap(loop.tick, (0, None))(hw, k) & (hw.period > 0)),
+            sampled=_any(now & (hw.period > 0)),
             rubbing=_any(hw.plant.viscous != 0) | _any(hw.plant.coulomb != 0),
             pulsing=_any((hw.pulses.pulses > 0) & jnp.any(hw.pulses.pulse_amp != 0, axis=-1)),
             noisy=_any(loop.noisy(hw)[2]),
@@ -522,7 +523,7 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
         period = jnp.maximum(hw.period, 1) * scn.dt
         S = C.schur_active(M)
         observed = C.observer_update(cp, st, c.d_hat, S, h.qd_prev, h.view_qd[:m], h.v_hold, h.v_hold, period)
-        d_hat = jnp.where(now & (k > 0), observed, c.d_hat)
+        d_hat = jnp.where(k > 0, observed, c.d_hat)  # kept only at an update (below)
         xi = loop.draws(hw, k, 2 * m + 2, m, flags.noisy)
         cmd = actuator.command(hw.actuator, jnp.stack(C.pfl(M, H, v)[0]) - d_hat, xi)
         return cmd, jnp.stack(v), d_hat, jnp.stack(M[-1])
