@@ -20,6 +20,7 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
+from pmlum_jax.params import BY_NAME, CONTROL
 from pmlum_jax.report import wilson_interval
 from pmlum_jax.sweep import read_params, read_toml, run_sweep
 
@@ -192,6 +193,29 @@ SCALES = (0.01, 0.003, 0.001)
 SCALE_LEVELS = (1e-5, 3e-5, 1e-4)  # around where the robust profile breaks down (the criterion: 1e-4)
 
 
+# Remedies (docs/method.md §7.5-7.7): (criterion, remedy, [base] entries without it, with it),
+# None: the robust profile as it is. The model-error remedies are in the robust profile; without
+# them is the robust profile of before (its other values spelled out, on the paper profile).
+NOISE_STOP = {"stop_q": 2e-5, "stop_v": 2e-5}  # the stop rule at twice the noise of 1e-5
+OBSERVER = {**NOISE_STOP, "observer_bw": 20.0}
+BEFORE = {
+    "profile": "paper",
+    **{p.name: p.robust for p in CONTROL if p.robust is not None and p.name not in ("adapt_approach", "fit_period")},
+    "gain_max": BY_NAME["gain_max"].default,
+}
+MODEL_REMEDY = "adapt_approach, gain_max = 16, fit_period (in the robust profile)"
+REMEDIES = (
+    *((f"model_error_{f}", MODEL_REMEDY, BEFORE, None) for f in ("m", "L", "l", "J")),
+    ("angle_noise", "stop rule at the noise (stop_q = stop_v = 2e-5)", None, NOISE_STOP),
+    ("velocity_noise", "stop rule at the noise", None, NOISE_STOP),
+    ("velocity_noise", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER),
+    ("quantization", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER),
+    ("delay", "prediction over the delay (predict_delay)", None, {"predict_delay": True}),
+    ("delay", "prediction over the delay and stop rule at 2e-5", None, {**NOISE_STOP, "predict_delay": True}),
+)
+COST_ROWS, COST_STEPS, COST_REPEATS = 512, 1000, 5
+
+
 def scale_definition(quick: bool) -> dict:
     c = Criterion("coulomb_scale", "", ("coulomb_3",), SCALE_LEVELS[:1] if quick else SCALE_LEVELS, "N m", "")
     d = definition(c, "robust", quick)
@@ -200,19 +224,20 @@ def scale_definition(quick: bool) -> dict:
     return dict(d, name="robustness_coulomb_scale")
 
 
-def definition(c: Criterion, profile: str, quick: bool) -> dict:
+def definition(c: Criterion, profile: str, quick: bool, extra=None, label: str = "") -> dict:
     """The criterion's sweep for ``profile``: the mc_aap1_robust distribution, 50 draws per
-    disturbance level, and the criterion's grid (``quick``: one draw, 2 levels, 30 s)."""
+    disturbance level, and the criterion's grid (``quick``: one draw, 2 levels, 30 s);
+    ``extra``: [base] entries on top (a remedy's), ``label`` the name's suffix."""
     d = read_toml(SWEEPS / "mc_aap1_robust.toml")
     levels = c.levels[:2] if quick else c.levels
     axes = {k: v for k, v in d["axes"].items() if k not in c.replaces}
     for name in c.axes:
         axes[name] = {"values": list(levels)} | ({"zip": "level"} if len(c.axes) > 1 else {})
-    base = dict(d["base"], **c.base, **PROFILES[profile])
+    base = dict(d["base"], **c.base, **PROFILES[profile], **(extra or {}))
     run = dict(d["run"], samples=1 if quick else 50) | ({"t_final": 30.0} if quick else {})
     if c.dt:
         run["dt"] = c.dt
-    return dict(d, name=f"robustness_{c.key}_{profile}", base=base, run=run, axes=axes)
+    return dict(d, name=f"robustness_{c.key}_{profile}{label}", base=base, run=run, axes=axes)
 
 
 def success(df: pd.DataFrame, t_final: float) -> pd.Series:
@@ -335,7 +360,9 @@ def main(argv=None) -> dict:
         hardware[p] = run_sweep(d, out=None if work is None else work / d["name"], progress=not a.quick)
     long = pd.concat([t.assign(criterion=k, profile=p) for (k, p), t in tables.items()], ignore_index=True)
     long.to_csv(figs / "success_by_level.csv", index=False)
-    lines = page(criteria, tables, hardware, figs, a.quick) + scale_section(scale)
+    remedies = run_remedies(criteria, tables, a.quick, work)
+    pd.concat([r.pop("long") for r in remedies], ignore_index=True).to_csv(figs / "remedies.csv", index=False)
+    lines = page(criteria, tables, hardware, figs, a.quick) + remedy_section(remedies) + scale_section(scale)
     (out / f"{NAME}.md").write_text("\n".join(lines + footer(NAME, a.quick, timer())))
     return {"tables": tables, "frames": frames, "hardware": hardware}
 
@@ -394,6 +421,95 @@ def page(criteria, tables, hardware, figs, quick) -> list[str]:
         lines += [md(pd.DataFrame(rows)), ""]
     lines += hardware_section(hardware)
     return lines
+
+
+def run_remedies(criteria, tables, quick: bool, work) -> list[dict]:
+    """Each remedy of :data:`REMEDIES` whose criterion ran: success by level without and with
+    it (the same rows), and its cost (:func:`cost`)."""
+    by_key = {c.key: c for c in criteria}
+    out = []
+    for i, (key, label, without, with_) in enumerate(REMEDIES):
+        if key not in by_key:
+            continue
+        c, t = by_key[key], {}
+        defs = {}
+        for side, extra in (("without", without), ("with", with_)):
+            if extra is None:
+                t[side], defs[side] = tables[(key, "robust")], definition(c, "robust", quick)
+                continue
+            d = definition(c, "robust", quick, extra, f"_remedy{i}_{side}")
+            df = run_sweep(d, out=None if work is None else work / d["name"], progress=not quick)
+            t[side], defs[side] = by_level(c, df, d["run"]["t_final"]), d
+        rates = cost(defs["without"], defs["with"], quick)
+        long = pd.concat([t[s].assign(side=s) for s in t], ignore_index=True).assign(criterion=key, remedy=label)
+        out.append(dict(criterion=c, label=label, tables=t, rates=rates, long=long))
+    return out
+
+
+def cost(without: dict, with_: dict, quick: bool) -> tuple:
+    """Trajectory-steps/s of the two sweeps' first :data:`COST_ROWS` rows over :data:`COST_STEPS`
+    steps, the median of :data:`COST_REPEATS` interleaved rounds (compiled first; in this process)."""
+    import time
+
+    import jax
+
+    from pmlum_jax.simulation import rollout_batch
+    from pmlum_jax.sweep import load_definition, rows_scenario
+
+    steps, repeats = (50, 1) if quick else (COST_STEPS, COST_REPEATS)
+    scns = []
+    for raw in (without, with_):
+        d = load_definition(raw)
+        scn = rows_scenario(d, d.rows.iloc[:COST_ROWS])[0]
+        jax.block_until_ready(rollout_batch(scn, steps))
+        scns.append(scn)
+    times = [[], []]
+    for _ in range(repeats):
+        for i, scn in enumerate(scns):
+            t0 = time.perf_counter()
+            jax.block_until_ready(rollout_batch(scn, steps))
+            times[i].append(time.perf_counter() - t0)
+    n = min(COST_ROWS, len(d.rows)) * steps
+    return tuple(n / float(np.median(x)) for x in times)
+
+
+def remedy_section(remedies: list) -> list[str]:
+    """The remedies' breakdown levels without and with each, success per level, cost."""
+    rows = []
+    for r in remedies:
+        c, t = r["criterion"], r["tables"]
+        s = {side: scores(c, tab) for side, tab in t.items()}
+        for sd in ("-", "+") if c.signed else ("",):
+            rows.append(
+                {
+                    "criterion": c.key + (f" ({sd})" if sd else ""),
+                    "remedy": r["label"],
+                    "without: 90 % / 50 %": " / ".join(_level(s["without"][(sd, th)]) for th in THRESHOLDS),
+                    "with: 90 % / 50 %": " / ".join(_level(s["with"][(sd, th)]) for th in THRESHOLDS),
+                    "traj-steps/s without / with": f"{r['rates'][0]:.3g} / {r['rates'][1]:.3g}",
+                }
+            )
+    lines = [
+        "## Remedies",
+        "",
+        "Each remedy of docs/method.md §7.5-7.7 on its criterion's rows, against the robust profile without it",
+        "(for the model error: the robust profile before these remedies joined it). The breakdown levels as",
+        f"above; the cost is the rate of the criterion's first {COST_ROWS} rows over {COST_STEPS} steps",
+        f"(median of {COST_REPEATS} interleaved rounds, this machine, this run).",
+        "",
+        md(pd.DataFrame(rows)),
+        "",
+        "Success per level, without -> with:",
+        "",
+    ]
+    for r in remedies:
+        t = r["tables"]
+        cells = [
+            f"{_level(lv)}: {100 * a:.1f} -> {100 * b:.1f}"
+            for lv, a, b in zip(t["without"]["level"], t["without"]["rate"], t["with"]["rate"])
+        ]
+        lines.append(f"- `{r['criterion'].key}`, {r['label']}: " + "; ".join(cells) + " %.")
+    return lines + ["", f"The table: [remedies.csv]({NAME}/remedies.csv).", ""]
 
 
 def scale_section(df: pd.DataFrame) -> list[str]:

@@ -144,6 +144,22 @@ def steering_period(cp: ControlParams, q20, v0, q2d):
     return (1 - cp.eta1) * wrap(q2d - q20) / v_eff
 
 
+FIT_ROOM = 0.9  # a lengthened cycle (fit_period) takes the PL at most this fraction of its way to q2d
+
+
+def fitted_period(cp: ControlParams, N, q20, v0, q2d):
+    """Eq. 41's period, or with ``fit_period`` the longer one at which eq. 43's amplitude is
+    A_max (eq. 43 solved for T: ``T^3 = 64 pi^2 (eta2 - 1) v0 / (N^2 A_max^2 sin 2 q20)``),
+    at most the time in which the PL, at the cycle's mean velocity ``(1 + eta2) v0 / 2``,
+    covers :data:`FIT_ROOM` of its way to q2d (§7.6)."""
+    T = steering_period(cp, q20, v0, q2d)
+    cube = 64 * jnp.pi**2 * (cp.eta2 - 1) * v0 / ((N * cp.A_max) ** 2 * sincos(2 * q20)[0])
+    room = FIT_ROOM * jnp.abs(wrap(q2d - q20)) / jnp.abs((1 + cp.eta2) * v0 / 2)
+    longer = jnp.minimum(jnp.cbrt(cube), room)
+    ok = (cp.fit_period > 0) & (cube > 0) & jnp.isfinite(longer)  # in S_b, with a finite A_max
+    return jnp.where(ok, jnp.maximum(T, jnp.where(ok, longer, T)), T)
+
+
 def steering_amplitude(cp: ControlParams, N, T, q20, v0):
     """Amplitude ``A = 8 pi / (N T) sqrt((eta2 - 1) v0 / (T sin 2 q20))`` (eq. 43), capped at A_max."""
     A = 8 * jnp.pi / (N * T) * jnp.sqrt((cp.eta2 - 1) * v0 / (T * sincos(2 * q20)[0]))
@@ -224,12 +240,13 @@ def _predicted_dv(N, A, T, q20):
 def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt):
     """State of a new steering cycle from the PL state ``(q20, v0)`` (Algorithm 2).
 
-    The period (eq. 41) is rounded by :func:`_even_steps`; the amplitude (eq. 43) is computed
-    from the rounded period, with N scaled by the learned gain (:func:`learned_gain`).
+    The period (eq. 41, or :func:`fitted_period`) is rounded by :func:`_even_steps`; the
+    amplitude (eq. 43) is computed from the rounded period, with N scaled by the learned gain
+    (:func:`learned_gain`).
     """
     q20 = wrap(q20)
-    T = _even_steps(steering_period(cp, q20, v0, q2d), dt)
     N = _gain_N(arm, st)
+    T = _even_steps(fitted_period(cp, N, q20, v0, q2d), dt)
     A = steering_amplitude(cp, N, T, q20, v0)
     return st._replace(
         mode=jnp.full_like(st.mode, STEER),
@@ -246,12 +263,12 @@ def learned_gain(cp: ControlParams, st: SteerState, v):
     """The gain after a cycle that ended at PL velocity ``v`` (§7.5).
 
     With ``adapt``, the ratio of the measured to the predicted velocity change of a steering
-    cycle multiplies the gain (clipped to [1/4, 4]); cycles that predicted almost no change
-    leave it alone.
+    cycle (and, with ``adapt_approach``, of an approach cycle) multiplies the gain (clipped
+    to [1 / gain_max, gain_max]); cycles that predicted almost no change leave it alone.
     """
     ratio = (v - st.v_c) / jnp.where(st.dv_pred != 0, st.dv_pred, 1.0)
     ok = (cp.adapt > 0) & (jnp.abs(st.dv_pred) > 1e-3 * jnp.abs(st.v_c) + 1e-12) & (ratio > 0)
-    return jnp.where(ok, jnp.clip(st.gain * ratio, 0.25, 4.0), st.gain)
+    return jnp.where(ok, jnp.clip(st.gain * ratio, 1 / cp.gain_max, cp.gain_max), st.gain)
 
 
 def _to_quadrant_edge(q, direction):
@@ -309,14 +326,24 @@ def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt
     """State of an approach cycle that changes the PL velocity by about ``dv`` (§7.2).
 
     Period :func:`approach_period` (rounded by :func:`_even_steps`); amplitude from eq. 36
-    solved for A with the model's N (the learned gain is for steering cycles near q2d), with
+    solved for A with the model's N (with ``adapt_approach``, scaled by the learned gain), with
     ``|sin 2q|`` floored at :data:`APPROACH_SIN_MIN` so that A stays bounded near the
     quadrant edges, and capped at ``A_max``.
     """
     T = _even_steps(approach_period(cp, v), dt)
-    s2 = jnp.maximum(jnp.abs(sincos(2 * (q2 + v * T / 2))[0]), APPROACH_SIN_MIN)  # at the cycle's mid-angle
-    A = jnp.minimum(8 * jnp.pi / (pvp_params(arm).N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
-    return st._replace(mode=jnp.full_like(st.mode, APPROACH), t_c=t, T=T, A=A, n_approach=st.n_approach + 1)
+    q_mid = q2 + v * T / 2  # the cycle's mid-angle
+    s2 = jnp.maximum(jnp.abs(sincos(2 * q_mid)[0]), APPROACH_SIN_MIN)
+    N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, st), pvp_params(arm).N)
+    A = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
+    return st._replace(
+        mode=jnp.full_like(st.mode, APPROACH),
+        t_c=t,
+        T=T,
+        A=A,
+        n_approach=st.n_approach + 1,
+        v_c=v,
+        dv_pred=_predicted_dv(N, A, T, q_mid),
+    )
 
 
 def settled_pl(cp: ControlParams, q, qd, q_d, Mp):
@@ -342,7 +369,7 @@ class ModeEvents(NamedTuple):
     sb: jnp.ndarray  # S_b holds for them (no margin)
     ask: jnp.ndarray  # STAGE1 with S_a, no switch, approach on: approach_push decides on a cycle
     dv: jnp.ndarray  # velocity change an approach cycle aims for (:func:`approach_push`)
-    learn: jnp.ndarray  # a steering cycle ended: update the learned gain
+    learn: jnp.ndarray  # a cycle ended whose velocity change updates the learned gain
     steer: jnp.ndarray  # start a steering cycle
     approach: jnp.ndarray  # start an approach cycle
     done: jnp.ndarray  # -> DONE
@@ -394,7 +421,7 @@ def mode_events(
         sb=sb,
         ask=ask,
         dv=dv,
-        learn=steer_end,
+        learn=steer_end | (cycle_end & (st.mode == APPROACH) & (cp.adapt_approach > 0)),
         steer=switch | (steer_end & ~at_rest & sb) | (drifted & sb),
         approach=ask & push,
         done=steer_end & at_rest,

@@ -52,7 +52,17 @@ STAGES = {
 HARDWARE = tuple(p for opts in STAGES.values() for p in opts)
 BY_NAME = {p.name: p for p in HARDWARE}
 # options that act at control updates: they need control_period > 0
-SAMPLED = ("lag", "tau_noise", "counts", "angle_noise", "vel_noise", "delay", "fd_velocity")
+SAMPLED = (
+    "lag",
+    "tau_noise",
+    "counts",
+    "angle_noise",
+    "vel_noise",
+    "delay",
+    "fd_velocity",
+    "observer_bw",
+    "predict_delay",
+)
 NOISE_STREAM = 0x5E15  # the fold_in index of a row's noise stream (axes use 0, 1, 2, ...)
 PULSE_INDEX = 2**31 - 1  # the index of the pulses' draw in a row's noise stream (steps use 0, 1, 2, ...)
 
@@ -80,7 +90,9 @@ class HwState(NamedTuple):
     """What the sampled loop carries from step to step: the controller's view of the state
     (held between updates), the delay buffer, the last measured angles, the held torque
     command, the motors' torque, the held accelerations and the view's active velocities at the
-    last update (the observer's)."""
+    last update (the disturbance observer's), the state observer's estimate ``(q, qd)`` at the
+    time of the latest reading and the accelerations commanded at the last updates (``a_buf[i]``
+    ``i + 1`` updates ago; :mod:`~pmlum_jax.estimator`)."""
 
     view_q: jnp.ndarray
     view_qd: jnp.ndarray
@@ -90,6 +102,8 @@ class HwState(NamedTuple):
     tau_act: jnp.ndarray
     v_hold: jnp.ndarray
     qd_prev: jnp.ndarray
+    obs: tuple
+    a_buf: jnp.ndarray
 
 
 def is_off(values: dict) -> bool:
@@ -187,7 +201,7 @@ def init_state(hw: Hardware, q0, qd0) -> HwState:
     m = n - 1
     zero = jnp.zeros(m, q0.dtype)
     buf = (jnp.broadcast_to(q0, (D, n)), jnp.broadcast_to(qd0, (D, n)))
-    return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m])
+    return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m], (q0, qd0), jnp.zeros((D, n), q0.dtype))
 
 
 def prepare(hw: Hardware, n: int) -> Hardware:
@@ -238,20 +252,29 @@ def noisy(hw: Hardware):
     return tuple(jnp.any(a != 0) for a in (hw.sensor.angle_noise, hw.sensor.vel_noise, hw.actuator.tau_noise))
 
 
-def sense(hw: Hardware, h: HwState, q, qd, k, dt, noise=True, barrier=None) -> HwState:
+def sense(hw: Hardware, h: HwState, q, qd, k, dt, noise=True, remedies=(True, True), barrier=None) -> HwState:
     """The sensor and the estimator at step ``k`` from the true state ``(q, qd)``: at an
-    update, the view becomes the estimate of ``delay`` updates before; else it is held.
-    ``noise``: the flags of :func:`draws` for the angles and the velocities; ``barrier``: a
-    fusion barrier the reading passes (the batched step's; the result is the same)."""
+    update, the view becomes the estimate of ``delay`` updates before (with ``observer_bw``
+    the state observer's, with ``predict_delay`` carried forward to now); else it is held.
+    ``noise``: the flags of :func:`draws` for the angles and the velocities; ``remedies``:
+    whether some row of the batch has the observer, the prediction (batch-level flags of
+    :func:`~pmlum_jax.controllers.when`); ``barrier``: a fusion barrier the reading passes
+    (the batched step's; the result is the same)."""
     barrier = barrier or (lambda x: x)
     n = q.shape[0]
     noise = (True, True) if noise is True else noise
     xi_q, xi_v = draws(hw, k, 0, n, noise[0]), draws(hw, k, n, n, noise[1])
     q_m, qd_m = barrier(sensor.measure(hw.sensor, q, qd, xi_q, xi_v))
-    est = estimator.estimate(hw.estimator, q_m, qd_m, h.q_last, hw.period * dt)
-    buf, (view_q, view_qd) = sensor.delayed(h.buf, est, hw.sensor.delay)
+    cfg, delay, period = hw.estimator, hw.sensor.delay, jnp.maximum(hw.period, 1) * dt
+    est = estimator.estimate(cfg, q_m, qd_m, h.q_last, hw.period * dt)
+    buf, reading = sensor.delayed(h.buf, est, delay)
+    lag = h.a_buf[jnp.asarray(delay).astype(jnp.int32)]  # held over the period up to the reading
+    obs = when(remedies[0], lambda: estimator.observe(cfg, h.obs, lag, reading[0], period), h.obs)
+    view = jax.tree.map(lambda a, b: jnp.where(cfg.observer_bw > 0, a, b), obs, reading)
+    ahead = when(remedies[1], lambda: estimator.predict(view, h.a_buf, delay, period), view)
+    view_q, view_qd = (jnp.where(cfg.predict_delay > 0, a, b) for a, b in zip(ahead, view))
     now = tick(hw, k)
-    new = h._replace(view_q=view_q, view_qd=view_qd, buf=buf, q_last=q_m)
+    new = h._replace(view_q=view_q, view_qd=view_qd, buf=buf, q_last=q_m, obs=obs)
     return barrier(jax.tree.map(lambda a, b: jnp.where(now, a, b), new, h))
 
 

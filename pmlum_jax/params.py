@@ -179,6 +179,24 @@ CONTROL = (
         robust=True,
     ),
     _p(
+        "adapt_approach",
+        False,
+        "",
+        "approach cycles design their amplitude with the learned gain and update it too (§7.5)",
+        "switch",
+        robust=True,
+    ),
+    _p(
+        "fit_period",
+        False,
+        "",
+        "a steering cycle whose amplitude (eq. 43) exceeds A_max is lengthened until it fits, "
+        "the PL kept short of q2d (§7.6)",
+        "switch",
+        robust=True,
+    ),
+    _p("gain_max", 4.0, "", "the learned gain stays within [1 / gain_max, gain_max] (§7.5)", lo=1, robust=16.0),
+    _p(
         "dob_tau",
         0.0,
         "s",

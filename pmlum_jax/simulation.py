@@ -411,7 +411,9 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     barrier = partial(materialize, token=token)
     q_c, qd_c = c.q, c.qd  # what the controller sees: the true state, or the sensors' (scn.hw)
     if scn.hw is not None:
-        sense = partial(loop.sense, noise=tuple(map(_any, loop.noisy(scn.hw)[:2])), barrier=barrier)
+        est = scn.hw.estimator
+        remedies = (_any(est.observer_bw > 0), _any(est.predict_delay > 0))
+        sense = partial(loop.sense, noise=tuple(map(_any, loop.noisy(scn.hw)[:2])), remedies=remedies, barrier=barrier)
         c = c._replace(hw=jax.vmap(sense, (0, 0, 0, 0, None, 0))(scn.hw, c.hw, c.q, c.qd, k, scn.dt))
         q_c, qd_c = c.hw.view_q, c.hw.view_qd
     ev = jax.vmap(partial(_state_events, barrier=barrier))(scn, c, t)
@@ -511,7 +513,8 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
     the observer learns from its view's change over the period (§7.3, with the held
     accelerations), then the law (eq. 16 or the cycle's input, PFL on the controller's
     model at the view, less the estimate) through the actuators' noise and limit.
-    Returns the loop state with the new command, the estimate and the M row of the view."""
+    Returns the loop state with the new command and the accelerations it asks for (pushed
+    into ``a_buf``), the estimate and the M row of the view."""
     hw, h, cp = scn.hw, c.hw, scn.ctrl
     m = scn.q0.shape[0] - 1
     now = loop.tick(hw, k) & (hw.period > 0)
@@ -525,11 +528,13 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
         observed = C.observer_update(cp, st, c.d_hat, S, h.qd_prev, h.view_qd[:m], h.v_hold, h.v_hold, period)
         d_hat = jnp.where(k > 0, observed, c.d_hat)  # kept only at an update (below)
         xi = loop.draws(hw, k, 2 * m + 2, m, flags.noisy)
-        cmd = actuator.command(hw.actuator, jnp.stack(C.pfl(M, H, v)[0]) - d_hat, xi)
-        return cmd, jnp.stack(v), d_hat, jnp.stack(M[-1])
+        tau_a, qdd_p = C.pfl(M, H, v)
+        cmd = actuator.command(hw.actuator, jnp.stack(tau_a) - d_hat, xi)
+        return cmd, jnp.stack(v + [qdd_p]), d_hat, jnp.stack(M[-1])
 
-    cmd, v, d_hat, Mp = C.when(flags.sampled, update, (h.cmd, h.v_hold, c.d_hat, c.Mp_prev))
-    keep = {"cmd": cmd, "v_hold": v, "qd_prev": h.view_qd[:m]}
+    cmd, a, d_hat, Mp = C.when(flags.sampled, update, (h.cmd, h.a_buf[0], c.d_hat, c.Mp_prev))
+    a_buf = jnp.concatenate([a[None], h.a_buf[:-1]])
+    keep = {"cmd": cmd, "v_hold": a[:m], "qd_prev": h.view_qd[:m], "a_buf": a_buf}
     h = h._replace(**{f: jnp.where(now, x, getattr(h, f)) for f, x in keep.items()})
     return h, jnp.where(now, d_hat, c.d_hat), jnp.where(now, Mp, c.Mp_prev)
 

@@ -88,6 +88,7 @@ def _file_and_flag(key):
     if p.kind == "gains":
         return 2.0, [p.flag, "3"], [3.0, 3.0]
     low, high = (0.3, 0.6) if p.hi is not None else (0.02, 0.03)
+    low, high = (low + (p.lo or 0), high + (p.lo or 0)) if p.lo and not p.lo_open else (low, high)
     return low, [p.flag, str(high)], high
 
 
