@@ -130,3 +130,15 @@ def save(fig, path: Path, dpi=110):
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+def splice(page: str, marks: tuple, section: str, anchor: str | None = None) -> str:
+    """``page`` with the ``section`` between ``marks`` (its first and last line) replaced in
+    place, else inserted before the line ``anchor`` (when the page has it), else appended."""
+    if marks[0] in page:
+        head, rest = page.split(marks[0], 1)
+        return head + section + rest.split(marks[1], 1)[1]
+    if anchor is not None and anchor in page:
+        head, rest = page.split(anchor, 1)
+        return head + section + "\n\n" + anchor + rest
+    return page.rstrip("\n") + "\n\n" + section + "\n"

@@ -48,7 +48,7 @@ from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_ba
 from pmlum_jax.sweep import load_definition, run_sweep
 
 from . import hlo
-from ._common import DOCS, ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser
+from ._common import DOCS, ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser, splice
 
 NAME = "performance"
 NOTES = DOCS / NAME / "notes.md"  # the hand-written part of the page
@@ -787,11 +787,7 @@ def hardware_section(table: pd.DataFrame) -> list[str]:
 
 def splice_hardware(page: str, table: pd.DataFrame) -> str:
     """``page`` with its hardware-loop section replaced (or appended)."""
-    section = "\n".join(hardware_section(table))
-    if HARDWARE_MARK[0] in page:
-        head, rest = page.split(HARDWARE_MARK[0], 1)
-        return head + section + rest.split(HARDWARE_MARK[1], 1)[1]
-    return page.rstrip("\n") + "\n\n" + section + "\n"
+    return splice(page, HARDWARE_MARK, "\n".join(hardware_section(table)))
 
 
 def main(argv=None) -> dict:

@@ -20,11 +20,11 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from pmlum_jax.params import BY_NAME, CONTROL
+from pmlum_jax.params import MODEL_ERROR_REMEDIES, robust_entries
 from pmlum_jax.report import wilson_interval
 from pmlum_jax.sweep import read_params, read_toml, run_sweep
 
-from ._common import DOCS, SWEEPS, Timer, fmt, footer, md, out_dir, parser, save, work_dir
+from ._common import DOCS, SWEEPS, Timer, fmt, footer, md, out_dir, parser, save, splice, work_dir
 
 NAME = "robustness"
 SAMPLED = {"control_period": 0.01}  # a 100 Hz loop, the fastest at the study's dt = 0.01 s
@@ -198,11 +198,7 @@ SCALE_LEVELS = (1e-5, 3e-5, 1e-4)  # around where the robust profile breaks down
 # them is the robust profile of before (its other values spelled out, on the paper profile).
 NOISE_STOP = {"stop_q": 2e-5, "stop_v": 2e-5}  # the stop rule at twice the noise of 1e-5
 OBSERVER = {**NOISE_STOP, "observer_bw": 20.0}
-BEFORE = {
-    "profile": "paper",
-    **{p.name: p.robust for p in CONTROL if p.robust is not None and p.name not in ("adapt_approach", "fit_period")},
-    "gain_max": BY_NAME["gain_max"].default,
-}
+BEFORE = robust_entries(MODEL_ERROR_REMEDIES)
 MODEL_REMEDY = "adapt_approach, gain_max = 16, fit_period (in the robust profile)"
 REMEDIES = (
     *((f"model_error_{f}", MODEL_REMEDY, BEFORE, None) for f in ("m", "L", "l", "J")),
@@ -214,6 +210,7 @@ REMEDIES = (
     ("delay", "prediction over the delay and stop rule at 2e-5", None, {**NOISE_STOP, "predict_delay": True}),
 )
 COST_ROWS, COST_STEPS, COST_REPEATS = 512, 1000, 5
+REMEDY_MARK = ("<!-- remedies: python -m analysis.robustness -->", "<!-- /remedies -->")
 
 
 def scale_definition(quick: bool) -> dict:
@@ -364,6 +361,10 @@ def main(argv=None) -> dict:
     pd.concat([r.pop("long") for r in remedies], ignore_index=True).to_csv(figs / "remedies.csv", index=False)
     lines = page(criteria, tables, hardware, figs, a.quick) + remedy_section(remedies) + scale_section(scale)
     (out / f"{NAME}.md").write_text("\n".join(lines + footer(NAME, a.quick, timer())))
+    method = out / "method.md"
+    if method.exists():  # the remedies' rows of docs/method.md §7.8
+        section = "\n".join([REMEDY_MARK[0], md(remedy_table(remedies)), REMEDY_MARK[1]])
+        method.write_text(splice(method.read_text(), REMEDY_MARK, section))
     return {"tables": tables, "frames": frames, "hardware": hardware}
 
 
@@ -473,8 +474,9 @@ def cost(without: dict, with_: dict, quick: bool) -> tuple:
     return tuple(n / float(np.median(x)) for x in times)
 
 
-def remedy_section(remedies: list) -> list[str]:
-    """The remedies' breakdown levels without and with each, success per level, cost."""
+def remedy_table(remedies: list) -> pd.DataFrame:
+    """One row per remedy (and side of a signed criterion): its breakdown levels without and
+    with it, its cost."""
     rows = []
     for r in remedies:
         c, t = r["criterion"], r["tables"]
@@ -489,6 +491,11 @@ def remedy_section(remedies: list) -> list[str]:
                     "traj-steps/s without / with": f"{r['rates'][0]:.3g} / {r['rates'][1]:.3g}",
                 }
             )
+    return pd.DataFrame(rows)
+
+
+def remedy_section(remedies: list) -> list[str]:
+    """The remedies' breakdown levels without and with each, success per level, cost."""
     lines = [
         "## Remedies",
         "",
@@ -497,7 +504,7 @@ def remedy_section(remedies: list) -> list[str]:
         f"above; the cost is the rate of the criterion's first {COST_ROWS} rows over {COST_STEPS} steps",
         f"(median of {COST_REPEATS} interleaved rounds, this machine, this run).",
         "",
-        md(pd.DataFrame(rows)),
+        md(remedy_table(remedies)),
         "",
         "Success per level, without -> with:",
         "",

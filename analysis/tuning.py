@@ -30,7 +30,22 @@ from pmlum_jax.cases import PAPER, paper_case
 from pmlum_jax.stats import wilson_interval
 from pmlum_jax.sweep import load_definition, read_params, read_toml, run_sweep
 
-from ._common import DOCS, RESULTS, ROOT, SWEEPS, Timer, cpu, fmt, footer, machine_line, md, out_dir, parser, save
+from ._common import (
+    DOCS,
+    RESULTS,
+    ROOT,
+    SWEEPS,
+    Timer,
+    cpu,
+    fmt,
+    footer,
+    machine_line,
+    md,
+    out_dir,
+    parser,
+    save,
+    splice,
+)
 
 NAME = "tuning"
 MC = dict(
@@ -518,18 +533,6 @@ def _grid_targets(tab: pd.DataFrame, labels: list) -> list[str]:
     return lines
 
 
-def splice_grid(page: str, section: str) -> str:
-    """``page`` with its model-error-grid ``section`` replaced in place, else inserted before
-    :data:`GRID_ANCHOR` (or appended)."""
-    if GRID_MARK[0] in page:
-        head, rest = page.split(GRID_MARK[0], 1)
-        return head + section + rest.split(GRID_MARK[1], 1)[1]
-    if GRID_ANCHOR in page:
-        head, rest = page.split(GRID_ANCHOR, 1)
-        return head + section + "\n\n" + GRID_ANCHOR + rest
-    return page.rstrip("\n") + "\n\n" + section + "\n"
-
-
 def grid_of(page: str) -> str | None:
     """The model-error-grid section of ``page`` (markers included), None if it has none."""
     if GRID_MARK[0] not in page:
@@ -541,7 +544,7 @@ def write_page(path, text: str):
     """``text`` to the page ``path``, with the model-error-grid section the page had (the grid
     is run by ``--model-error-grid`` alone)."""
     kept = grid_of(path.read_text()) if path.exists() else None
-    path.write_text(text if kept is None else splice_grid(text, kept))
+    path.write_text(text if kept is None else splice(text, GRID_MARK, kept, GRID_ANCHOR))
 
 
 def grid_main(out, quick: bool) -> pd.DataFrame:
@@ -568,7 +571,9 @@ def grid_main(out, quick: bool) -> pd.DataFrame:
     save(grid_figure(tab), d_out / "model_error_grid.png")
     section = "\n".join(grid_section(tab, files, kw["rows_per_level"], kw["seeds"], clock(), quick))
     page = out / f"{NAME}.md"
-    page.write_text(splice_grid(page.read_text() if page.exists() else "# Tuning the robust profile\n", section))
+    page.write_text(
+        splice(page.read_text() if page.exists() else "# Tuning the robust profile\n", GRID_MARK, section, GRID_ANCHOR)
+    )
     print(section)
     return tab
 

@@ -207,6 +207,16 @@ CONTROL = (
 )
 BY_NAME = {p.name: p for p in CONTROL}
 SCALARS = tuple(p.name for p in CONTROL if p.kind != "gains")
+MODEL_ERROR_REMEDIES = ("adapt_approach", "gain_max", "fit_period")  # in the robust profile since §7.5-7.6
+
+
+def robust_entries(leave_out=()) -> dict:
+    """The robust profile as [base] entries on the paper profile, the remedies named in
+    ``leave_out`` at their (paper) defaults: e.g. the robust profile before
+    :data:`MODEL_ERROR_REMEDIES` joined it."""
+    on = {p.name: p.default if p.name in leave_out else p.robust for p in CONTROL if p.robust is not None}
+    return {"profile": "paper", **on}
+
 
 ControlParams = NamedTuple("ControlParams", [(p.name, object) for p in CONTROL])
 ControlParams.__doc__ = (

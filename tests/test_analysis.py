@@ -280,7 +280,11 @@ def test_the_hardware_section_of_the_performance_page_is_replaced_in_place():
 
 
 def test_the_model_error_grid_section_is_replaced_in_place_and_kept_by_a_full_run(tmp_path):
-    from analysis.tuning import GRID_ANCHOR, GRID_MARK, grid_of, splice_grid, write_page
+    from analysis._common import splice
+    from analysis.tuning import GRID_ANCHOR, GRID_MARK, grid_of, write_page
+
+    def splice_grid(page, section):
+        return splice(page, GRID_MARK, section, GRID_ANCHOR)
 
     one, two = (f"{GRID_MARK[0]}\n## Grid\n\n{x}\n{GRID_MARK[1]}" for x in ("first", "second"))
     page = splice_grid(f"# Tuning\n\nbody\n\n{GRID_ANCHOR}\n\ntail\n", one)

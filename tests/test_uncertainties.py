@@ -18,6 +18,8 @@ from pmlum_jax import actuator, loop, plant, sensor
 from pmlum_jax.errors import UserError
 from pmlum_jax.integrator import odeint, rk4_step
 from pmlum_jax.model import kinetic_energy
+from pmlum_jax.params import MODEL_ERROR_REMEDIES, robust_entries
+from pmlum_jax.sweep import read_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 Q_D = [1.4290, -1.0792, -1.8458]
@@ -204,8 +206,11 @@ def test_every_option_off_in_a_sweep_file_runs_the_ideal_loop():
 @pytest.mark.parametrize("name", ["eta_grid", "gain_grid", "mc_aap1", "mc_aap1_robust", "paper_cases", "sb_region"])
 def test_every_option_off_gives_the_shipped_sweeps_bits_of_before(name):
     """tests/data/off_bits.json: metrics of rows of each shipped sweep written by the code
-    before the uncertainties existed; every option set to its default (off) in [base] too."""
-    _off_bits(name, {p.name: p.default for p in loop.HARDWARE})
+    before the uncertainties existed; every option set to its default (off) in [base] too,
+    and a robust file's profile as it was then (without the remedies of §7.5-7.6 it gained since)."""
+    off = {p.name: p.default for p in loop.HARDWARE}
+    robust = read_toml(ROOT / "sweeps" / f"{name}.toml").get("base", {}).get("profile") == "robust"
+    _off_bits(name, {**off, **(robust_entries(MODEL_ERROR_REMEDIES) if robust else {})})
 
 
 @pytest.mark.slow  # three shapes of the sampled loop compiled (~30 s)

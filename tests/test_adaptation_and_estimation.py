@@ -1,0 +1,168 @@
+"""The remedies of docs/method.md §7.5-7.7 for model error and sensing: the gain learned from
+approach cycles and its bound, the period fitted to the amplitude cap, the state observer and
+the delay prediction."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import pmlum_jax as pj
+from pmlum_jax import controllers as C
+from pmlum_jax import estimator, loop
+from pmlum_jax.errors import UserError
+from pmlum_jax.model import pvp_params
+from pmlum_jax.params import MODEL_ERROR_REMEDIES, ControlParams, resolve, robust_entries
+
+Q_D = [1.2, 0.4, -1.8456]
+
+
+def _cp(profile="paper", **kw):
+    return ControlParams(**{k: jnp.asarray(v) for k, v in resolve(2, profile, **kw).items()})
+
+
+def _state(**kw):
+    nan = jnp.nan
+    st = C.SteerState(jnp.int32(C.STAGE1), nan, nan, nan, jnp.int32(0), jnp.int32(0), nan, nan, jnp.float64(1.0))
+    return st._replace(**{k: jnp.asarray(v) for k, v in kw.items()})
+
+
+def test_the_learned_gain_is_bounded_by_gain_max():
+    st = _state(v_c=0.05, dv_pred=-0.001)  # a cycle that predicted -1e-3 rad/s ...
+    got = 0.05 - 0.02  # ... and got -2e-2: the plant responds 20 x
+    assert float(C.learned_gain(_cp(adapt=True), st, got)) == 4.0  # the default bound
+    assert float(C.learned_gain(_cp("robust"), st, got)) == 16.0
+    assert float(C.learned_gain(_cp(adapt=True, gain_max=32.0), st, got)) == pytest.approx(20.0)
+
+
+@pytest.mark.parametrize("adapt_approach", [False, True])
+def test_an_approach_cycle_designs_with_the_learned_gain_and_teaches_it(adapt_approach):
+    arm = pj.preset("AAP1")
+    cp = _cp(approach=True, adapt_approach=adapt_approach)
+    st = _state(gain=jnp.float64(4.0))
+    q2, v, dv = -1.2, 0.0, -0.02  # sin 2q < 0 here: a cycle can only lower v
+    a = C.approach_cycle(arm, cp, st, 0.0, q2, v, dv, 0.01)
+    b = C.approach_cycle(arm, cp, _state(), 0.0, q2, v, dv, 0.01)
+    # a 4 x larger response asks for half the amplitude (dv ~ (A N)^2, eq. 36)
+    assert float(a.A) == pytest.approx(float(b.A) / (2 if adapt_approach else 1))
+    # what eq. 36 predicts for the cycle with the N it was designed with: the change it aims for
+    # (|sin 2q| >= s_min here), against which the gain learns its end
+    assert float(a.dv_pred) == pytest.approx(dv, rel=1e-12) and float(a.v_c) == v
+    # its end updates the gain only with adapt_approach
+    q = jnp.array([1.2, 0.4, q2])
+    ev = C.mode_events(arm, cp, a, float(a.T), q, jnp.zeros(3), jnp.array(Q_D), 0.01, jnp.array([0.1, 0.1, 1.0]))
+    assert bool(ev.learn) == adapt_approach and bool(ev.to_stage1)
+
+
+def _amplitude(cp, N, T, q20, v0):
+    return float(8 * np.pi / (N * T) * np.sqrt((cp.eta2 - 1) * v0 / (T * np.sin(2 * q20))))
+
+
+def test_a_fitted_period_brings_the_amplitude_down_to_the_cap_and_keeps_the_pl_short_of_q2d():
+    arm = pj.preset("AAP1")
+    N = float(pvp_params(arm).N)
+    q2d, q20, v0 = -1.8456, -1.78, -0.09  # fast and close: eq. 41 gives a short period, eq. 43 a big A
+    off, on = _cp(A_max=10.0), _cp(A_max=10.0, fit_period=True)
+    T41 = float(C.steering_period(off, q20, v0, q2d))
+    assert float(C.fitted_period(off, N, q20, v0, q2d)) == T41
+    assert _amplitude(off, N, T41, q20, v0) > 10.0
+    T = float(C.fitted_period(on, N, q20, v0, q2d))
+    assert T > T41 and _amplitude(on, N, T, q20, v0) == pytest.approx(10.0)
+    # the room: the PL, at the cycle's mean velocity, covers at most 90 % of its way to q2d
+    far = _cp(A_max=1.0, fit_period=True)
+    T_room = float(C.fitted_period(far, N, q20, v0, q2d))
+    assert T_room * abs((1 + far.eta2) * v0 / 2) == pytest.approx(C.FIT_ROOM * abs(q2d - q20))
+    # an amplitude within the cap, or no cap: eq. 41 as it is
+    assert float(C.fitted_period(_cp(A_max=1e6, fit_period=True), N, q20, v0, q2d)) == T41
+    assert float(C.fitted_period(_cp(fit_period=True, A_max=float("inf")), N, q20, v0, q2d)) == T41
+
+
+@pytest.mark.slow  # 2 x 150 rows of 200 s
+def test_the_robust_profile_holds_at_20_percent_model_error_where_it_did_not_before():
+    """Target (a) of the model-error study at one level, on rows no tuning drew: the robust
+    profile converges >= 95 % at model error -0.2; the profile before its remedies did not."""
+    from analysis.tuning import grid_definition
+    from pmlum_jax.sweep import run_sweep
+
+    now = run_sweep(grid_definition([-0.2], 100, 11), progress=False)
+    before = run_sweep(grid_definition([-0.2], 100, 11, robust_entries(MODEL_ERROR_REMEDIES)), progress=False)
+    assert now["status"].eq("converged").mean() >= 0.95
+    assert before["status"].eq("converged").mean() < 0.90
+
+
+# --- the state observer and the delay prediction (estimator.py) ---------------------------
+
+
+def _cfg(**kw):
+    values = loop.resolve(3, dict(control_period=0.01, **kw))
+    return loop.prepare(loop.build(values, 0.01, (0, 0), int(values["delay"]) + 1), 3)
+
+
+def test_the_observers_error_recursion_has_both_poles_at_exp_minus_bandwidth_times_period():
+    hw, h = _cfg(observer_bw=20.0), 0.01
+    a, y = jnp.zeros(3), jnp.zeros(3)
+    # the map from the estimate's error to the next one (y = the truth, here 0 at rest)
+    J = jax.jacobian(lambda x: jnp.stack(estimator.observe(hw.estimator, (x[0:1], x[1:2]), a[:1], y[:1], h)))(
+        jnp.zeros(2)
+    )
+    poles = np.linalg.eigvals(np.asarray(J).reshape(2, 2))
+    np.testing.assert_allclose(poles, np.exp(-20.0 * h), rtol=1e-6)
+
+
+def test_the_observer_follows_a_known_acceleration_exactly_and_averages_noise_down():
+    """Truth: q = q0 + v0 t + a t^2 / 2 per joint. With the acceleration it is told, the
+    observer started on the truth stays on it; on noisy angles its velocity error is far
+    below the finite differences' (sqrt(2) sigma / h)."""
+    hw, h, n = _cfg(observer_bw=10.0), 0.01, 3
+    q0, v0, a = np.array([0.1, -0.2, 0.3]), np.array([0.5, 0.0, -0.1]), np.array([0.2, -1.0, 0.05])
+    truth = lambda t: (q0 + v0 * t + a * t * t / 2, v0 + a * t)  # noqa: E731
+    x = tuple(map(jnp.asarray, truth(0.0)))
+    for k in range(1, 200):
+        x = estimator.observe(hw.estimator, x, jnp.asarray(a), jnp.asarray(truth(k * h)[0]), h)
+    np.testing.assert_allclose(np.asarray(x[0]), truth(199 * h)[0], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(x[1]), truth(199 * h)[1], atol=1e-10)
+    rng = np.random.default_rng(0)
+    sigma, errs = 1e-4, []
+    for k in range(1, 3000):
+        q, v = truth(k * h)
+        x = estimator.observe(hw.estimator, x, jnp.asarray(a), jnp.asarray(q + sigma * rng.standard_normal(n)), h)
+        if k > 500:
+            errs.append(np.asarray(x[1]) - v)
+    assert np.std(errs) < 0.05 * np.sqrt(2) * sigma / h
+
+
+@pytest.mark.parametrize("delay", [1, 3])
+def test_the_prediction_carries_a_delayed_reading_to_now_with_the_commanded_accelerations(delay):
+    """A k-period delay, accelerations held per period (a double integrator): the predicted
+    view is the true state now (solve_ivp of the same piecewise-constant acceleration)."""
+    h, n = 0.01, 3
+    hw = _cfg(delay=delay, predict_delay=True)
+    acc = np.array([[0.3 * (j % 3) - 0.2, 1.0 - 0.1 * j, 0.05 * j] for j in range(12)])  # a_j held over update j
+    x0 = np.r_[0.1, 0.2, -0.3, 0, 0, 0]
+    f = lambda t, x: np.r_[x[n:], acc[min(int(t / h + 1e-9), 11)]]  # noqa: E731
+    ode = solve_ivp(f, (0, 12 * h), x0, max_step=h / 50, rtol=1e-12, atol=1e-14, dense_output=True)
+    st = loop.init_state(hw, jnp.asarray(ode.y[:n, 0]), jnp.asarray(ode.y[n:, 0]))
+    for j in range(12):
+        x = ode.sol(j * h)
+        st = loop.sense(hw, st, jnp.asarray(x[:n]), jnp.asarray(x[n:]), j, h)
+        if j >= delay:
+            np.testing.assert_allclose(np.asarray(st.view_q), x[:n], atol=1e-10)
+            np.testing.assert_allclose(np.asarray(st.view_qd), x[n:], atol=1e-9)
+        st = st._replace(a_buf=jnp.concatenate([jnp.asarray(acc[j])[None], st.a_buf[:-1]]))  # what _update pushes
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"observer_bw": -1.0, "control_period": 0.01}, "'observer_bw' must be >= 0"),
+        ({"observer_bw": 10.0}, "'observer_bw' acts at control updates: it needs a control_period > 0"),
+        ({"predict_delay": True, "delay": 0}, "'predict_delay' acts at control updates"),
+        ({"gain_max": 0.5}, "'gain_max' must be >= 1"),
+    ],
+)
+def test_bad_remedy_settings_are_refused_in_one_line(options, message):
+    with pytest.raises(UserError, match=message):
+        pj.simulate(pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], Q_D, dt=0.01, **options), 1.0)
