@@ -248,15 +248,13 @@ def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt
     N = _gain_N(arm, st)
     T = _even_steps(fitted_period(cp, N, q20, v0, q2d), dt)
     A = steering_amplitude(cp, N, T, q20, v0)
-    return st._replace(
-        mode=jnp.full_like(st.mode, STEER),
-        t_c=t,
-        T=T,
-        A=A,
-        n_cycles=st.n_cycles + 1,
-        v_c=v0,
-        dv_pred=_predicted_dv(N, A, T, q20),
-    )
+    return _cycle(st, STEER, t, T, A, v0, _predicted_dv(N, A, T, q20), n_cycles=st.n_cycles + 1)
+
+
+def _cycle(st: SteerState, mode, t, T, A, v0, dv_pred, **count) -> SteerState:
+    """``st`` in a new cycle of ``mode`` from ``t``: period, amplitude, the PL velocity it
+    starts from and the change eq. 36 predicts for it (what :func:`learned_gain` compares)."""
+    return st._replace(mode=jnp.full_like(st.mode, mode), t_c=t, T=T, A=A, v_c=v0, dv_pred=dv_pred, **count)
 
 
 def learned_gain(cp: ControlParams, st: SteerState, v):
@@ -335,15 +333,7 @@ def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt
     s2 = jnp.maximum(jnp.abs(sincos(2 * q_mid)[0]), APPROACH_SIN_MIN)
     N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, st), pvp_params(arm).N)
     A = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
-    return st._replace(
-        mode=jnp.full_like(st.mode, APPROACH),
-        t_c=t,
-        T=T,
-        A=A,
-        n_approach=st.n_approach + 1,
-        v_c=v,
-        dv_pred=_predicted_dv(N, A, T, q_mid),
-    )
+    return _cycle(st, APPROACH, t, T, A, v, _predicted_dv(N, A, T, q_mid), n_approach=st.n_approach + 1)
 
 
 def settled_pl(cp: ControlParams, q, qd, q_d, Mp):
