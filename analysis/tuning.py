@@ -457,7 +457,10 @@ GRID_HISTORY = (  # how the risk-aware file was found: the runs before it (measu
     "term, stopped after 59 iterations: the torque excess is unbounded, and widened rows with a very large peak "
     "torque drove the steps (the mean objective of iterations 10-19 was 272, where a row without torque excess "
     "scores at most 7); validation 0.86 at the start, 1.01-1.06 after. (3) `--objective cvar:0.5 --w-tau 0`, "
-    "the file shipped as `mc_aap1_robust_risk.toml`: 100 iterations, the best validation check at iteration 60."
+    "the file shipped as `mc_aap1_robust_risk.toml`: 100 iterations, the best validation check at iteration 60. "
+    "These runs tuned the robust profile before the remedies of docs/method.md §7.5-7.6 (the gain learned from "
+    'approach cycles, its wider bound, the fitted period) joined it; the file names `profile = "robust"`, so '
+    "the grid above runs it with them, and it was not tuned again."
 )
 
 
