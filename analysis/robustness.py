@@ -31,7 +31,7 @@ SAMPLED = {"control_period": 0.01}  # a 100 Hz loop, the fastest at the study's 
 PROFILES = {  # name -> [base] entries
     "literal": {"profile": "paper"},
     "robust": {"profile": "robust"},
-    "tuned": {**read_params(DOCS / "tuning" / "mc_aap1_robust.toml")},
+    "tuned": {**read_params(DOCS / "tuning" / "mc_aap1_robust_risk.toml")},  # the risk-aware file
 }
 THRESHOLDS = (0.9, 0.5)
 HOLD = 20.0  # s: a success is converged and held at least this long before the horizon
@@ -193,21 +193,23 @@ SCALES = (0.01, 0.003, 0.001)
 SCALE_LEVELS = (1e-5, 3e-5, 1e-4)  # around where the robust profile breaks down (the criterion: 1e-4)
 
 
-# Remedies (docs/method.md §7.5-7.7): (criterion, remedy, [base] entries without it, with it),
-# None: the robust profile as it is. The model-error remedies are in the robust profile; without
+# Remedies (docs/method.md §7.5-7.9): (criterion, remedy, [base] entries without it, with it,
+# the controller option that takes the criterion's level row by row, if any), None: the robust
+# profile as it is. The model-error remedies are in the robust profile; without
 # them is the robust profile of before (its other values spelled out, on the paper profile).
 NOISE_STOP = {"stop_q": 2e-5, "stop_v": 2e-5}  # the stop rule at twice the noise of 1e-5
 OBSERVER = {**NOISE_STOP, "observer_bw": 20.0}
 BEFORE = robust_entries(MODEL_ERROR_REMEDIES)
 MODEL_REMEDY = "adapt_approach, gain_max = 16, fit_period (in the robust profile)"
 REMEDIES = (
-    *((f"model_error_{f}", MODEL_REMEDY, BEFORE, None) for f in ("m", "L", "l", "J")),
-    ("angle_noise", "stop rule at the noise (stop_q = stop_v = 2e-5)", None, NOISE_STOP),
-    ("velocity_noise", "stop rule at the noise", None, NOISE_STOP),
-    ("velocity_noise", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER),
-    ("quantization", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER),
-    ("delay", "prediction over the delay (predict_delay)", None, {"predict_delay": True}),
-    ("delay", "prediction over the delay and stop rule at 2e-5", None, {**NOISE_STOP, "predict_delay": True}),
+    *((f"model_error_{f}", MODEL_REMEDY, BEFORE, None, None) for f in ("m", "L", "l", "J")),
+    ("passive_coulomb", "planning with the PL's friction (pl_coulomb = the level)", None, {}, "pl_coulomb"),
+    ("angle_noise", "stop rule at the noise (stop_q = stop_v = 2e-5)", None, NOISE_STOP, None),
+    ("velocity_noise", "stop rule at the noise", None, NOISE_STOP, None),
+    ("velocity_noise", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER, None),
+    ("quantization", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER, None),
+    ("delay", "prediction over the delay (predict_delay)", None, {"predict_delay": True}, None),
+    ("delay", "prediction over the delay and stop rule at 2e-5", None, {**NOISE_STOP, "predict_delay": True}, None),
 )
 COST_ROWS, COST_STEPS, COST_REPEATS = 512, 1000, 5
 REMEDY_MARK = ("<!-- remedies: python -m analysis.robustness -->", "<!-- /remedies -->")
@@ -362,7 +364,7 @@ def main(argv=None) -> dict:
     lines = page(criteria, tables, hardware, figs, a.quick) + remedy_section(remedies) + scale_section(scale)
     (out / f"{NAME}.md").write_text("\n".join(lines + footer(NAME, a.quick, timer())))
     method = out / "method.md"
-    if method.exists():  # the remedies' rows of docs/method.md §7.8
+    if method.exists():  # the remedies' rows of docs/method.md §7.9
         section = "\n".join([REMEDY_MARK[0], md(remedy_table(remedies)), REMEDY_MARK[1]])
         method.write_text(splice(method.read_text(), REMEDY_MARK, section))
     return {"tables": tables, "frames": frames, "hardware": hardware}
@@ -377,7 +379,9 @@ def page(criteria, tables, hardware, figs, quick) -> list[str]:
         "can pass through the box in the last steps and end `converged`; those rows are counted as failures",
         "and in the CSV's `converged late`) against the level of each uncertainty of docs/options.md, for the",
         'literal method (`profile = "paper"`), the robust profile and the shipped tuned file',
-        "(`docs/tuning/mc_aap1_robust.toml`, tuned on the ideal loop). Each level holds 200 rows drawn from",
+        "(the risk-aware `docs/tuning/mc_aap1_robust_risk.toml`, tuned on the ideal loop with the model",
+        "error widened to +-0.3; the mean-tuned file trades the margin away: docs/tuning.md). Each level",
+        "holds 200 rows drawn from",
         "the Monte Carlo study's distribution (`sweeps/mc_aap1_robust.toml`: random initial angles and PL",
         "velocity, 4 disturbance levels x 50 draws, +-10 % model error), the same rows at every level and",
         "for every profile; every criterion is one `pmlum sweep` per profile. The 95 % intervals are",
@@ -429,7 +433,7 @@ def run_remedies(criteria, tables, quick: bool, work) -> list[dict]:
     it (the same rows), and its cost (:func:`cost`)."""
     by_key = {c.key: c for c in criteria}
     out = []
-    for i, (key, label, without, with_) in enumerate(REMEDIES):
+    for i, (key, label, without, with_, follow) in enumerate(REMEDIES):
         if key not in by_key:
             continue
         c, t = by_key[key], {}
@@ -439,6 +443,9 @@ def run_remedies(criteria, tables, quick: bool, work) -> list[dict]:
                 t[side], defs[side] = tables[(key, "robust")], definition(c, "robust", quick)
                 continue
             d = definition(c, "robust", quick, extra, f"_remedy{i}_{side}")
+            if follow is not None and side == "with":
+                for name in (c.axes[0], follow):
+                    d["axes"][name] = {"values": d["axes"][c.axes[0]]["values"], "zip": "level"}
             df = run_sweep(d, out=None if work is None else work / d["name"], progress=not quick)
             t[side], defs[side] = by_level(c, df, d["run"]["t_final"]), d
         rates = cost(defs["without"], defs["with"], quick)
@@ -499,7 +506,7 @@ def remedy_section(remedies: list) -> list[str]:
     lines = [
         "## Remedies",
         "",
-        "Each remedy of docs/method.md §7.5-7.7 on its criterion's rows, against the robust profile without it",
+        "Each remedy of docs/method.md §7.5-7.8 on its criterion's rows, against the robust profile without it",
         "(for the model error: the robust profile before these remedies joined it). The breakdown levels as",
         f"above; the cost is the rate of the criterion's first {COST_ROWS} rows over {COST_STEPS} steps",
         f"(median of {COST_REPEATS} interleaved rounds, this machine, this run).",

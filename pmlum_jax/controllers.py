@@ -248,6 +248,14 @@ def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt
     N = _gain_N(arm, st)
     T = _even_steps(fitted_period(cp, N, q20, v0, q2d), dt)
     A = steering_amplitude(cp, N, T, q20, v0)
+    # with passive-joint friction (§7.8): brake to eta2 v0, or to the speed that still coasts to
+    # q2d if that is more; the friction takes a_f T of it, the cycle the rest
+    a_f, speed = friction_decel(cp, arm), jnp.abs(v0)
+    left = jnp.abs(wrap(q2d - q20)) - speed * (1 + cp.eta2) / 2 * T
+    loss = friction_loss(cp, a_f, (1 + cp.eta2) / 2 * speed, T)
+    share = jnp.sign(v0) * (jnp.maximum(cp.eta2 * speed, speed_for(a_f, left, 0.0)) - speed + loss)
+    A_f = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.maximum(share / (T * sincos(2 * q20)[0]), 0.0)), cp.A_max)
+    A = jnp.where(a_f > 0, A_f, A)
     return _cycle(st, STEER, t, T, A, v0, _predicted_dv(N, A, T, q20), n_cycles=st.n_cycles + 1)
 
 
@@ -257,14 +265,16 @@ def _cycle(st: SteerState, mode, t, T, A, v0, dv_pred, **count) -> SteerState:
     return st._replace(mode=jnp.full_like(st.mode, mode), t_c=t, T=T, A=A, v_c=v0, dv_pred=dv_pred, **count)
 
 
-def learned_gain(cp: ControlParams, st: SteerState, v):
-    """The gain after a cycle that ended at PL velocity ``v`` (§7.5).
+def learned_gain(cp: ControlParams, st: SteerState, v, a_f=0.0):
+    """The gain after a cycle that ended at PL velocity ``v`` (§7.5); ``a_f``: the friction's
+    deceleration (:func:`friction_decel`), whose share of the change is not the cycle's.
 
     With ``adapt``, the ratio of the measured to the predicted velocity change of a steering
     cycle (and, with ``adapt_approach``, of an approach cycle) multiplies the gain (clipped
     to [1 / gain_max, gain_max]); cycles that predicted almost no change leave it alone.
     """
-    ratio = (v - st.v_c) / jnp.where(st.dv_pred != 0, st.dv_pred, 1.0)
+    lost = jnp.sign(st.v_c) * friction_loss(cp, a_f, (st.v_c + v) / 2, st.T)
+    ratio = (v - st.v_c + lost) / jnp.where(st.dv_pred != 0, st.dv_pred, 1.0)
     ok = (cp.adapt > 0) & (jnp.abs(st.dv_pred) > 1e-3 * jnp.abs(st.v_c) + 1e-12) & (ratio > 0)
     return jnp.where(ok, jnp.clip(st.gain * ratio, 1 / cp.gain_max, cp.gain_max), st.gain)
 
@@ -275,13 +285,42 @@ def _to_quadrant_edge(q, direction):
     return jnp.where(direction > 0, jnp.ceil(q / quarter) * quarter - q, q - jnp.floor(q / quarter) * quarter)
 
 
+def coast_reach(cp: ControlParams, a_f, v):
+    """How far a PL at ``v`` coasts against the Coulomb friction the controller assumes
+    (deceleration ``a_f``, :func:`friction_decel`): ``(v^2 / 2 + (pi^2 / 12) v_s^2 tanh(|v| /
+    v_s)) / a_f`` with ``v_s = pl_coulomb_v``, the creep of ``cf tanh(qd / v_s)`` below v_s
+    included (exact for ``|v| >> v_s``); inf without friction (§7.8)."""
+    vs = cp.pl_coulomb_v
+    dist = v * v / 2 + (jnp.pi**2 / 12) * vs * vs * jnp.tanh(jnp.abs(v) / vs)
+    return jnp.where(a_f > 0, dist / jnp.where(a_f > 0, a_f, 1.0), jnp.inf)
+
+
+def friction_loss(cp: ControlParams, a_f, v, T):
+    """The speed the friction takes from a PL at about ``|v|`` over ``T``: ``a_f tanh(|v| /
+    v_s) T`` (§7.8)."""
+    return jnp.where(a_f > 0, a_f * jnp.tanh(jnp.abs(v) / cp.pl_coulomb_v) * T, 0.0)
+
+
+def speed_for(a_f, dist, spare):
+    """The speed that coasts ``dist`` against the friction with ``spare`` left,
+    ``sqrt(spare^2 + 2 a_f dist)``; ``spare`` without friction (§7.8)."""
+    return jnp.where(a_f > 0, jnp.sqrt(spare * spare + 2 * a_f * jnp.maximum(dist, 0.0)), spare)
+
+
+def friction_decel(cp: ControlParams, arm: Arm):
+    """The PL's deceleration by the passive joint's Coulomb friction the controller assumes,
+    ``pl_coulomb / M_pp`` with ``M_pp = b2`` (eq. 10) of the controller's model (0: none
+    assumed, the paper's frictionless PL)."""
+    return cp.pl_coulomb / pvp_params(arm).b2
+
+
 def approach_period(cp: ControlParams, v):
     """Period of an approach cycle: ``approach_T``, shortened so that the PL moves at most
     pi/4 during it (eq. 36 holds for a PL that stays in one quadrant)."""
     return jnp.minimum(cp.approach_T, (jnp.pi / 4) / jnp.maximum(jnp.abs(v), 1e-12))
 
 
-def approach_push(cp: ControlParams, q2, v, q2d, sb=None, barrier=None):
+def approach_push(cp: ControlParams, q2, v, q2d, sb=None, a_f=0.0, barrier=None):
     """Whether to run an approach cycle now, and the velocity change it aims for (§7.2).
 
     ``E`` is the S_b entry edge (+-pi/2) and ``d`` the direction S_b needs (from E toward
@@ -296,6 +335,9 @@ def approach_push(cp: ControlParams, q2, v, q2d, sb=None, barrier=None):
     along ``-d`` slower than ``approach_v``. A cycle starts only with room for it in the
     quadrant and, unless the PL is almost at rest, away from the quadrant edges
     (``|sin 2q| >= APPROACH_SIN_MIN``), where a cycle can do little. Returns ``(push, dv)``.
+    With passive-joint friction (``a_f > 0``, §7.8) each target speed is raised to coast to
+    where it leads (q2d forward, the feeder's edge backward) with ``approach_v`` to spare, and
+    a PL coasts on only if the friction lets it reach.
     ``sb``: :func:`s_b` of the PL state when already computed (:class:`ModeEvents`). ``barrier``: a
     function the terms both outputs share pass through (the batched step's fusion barrier;
     the result is the same).
@@ -308,16 +350,20 @@ def approach_push(cp: ControlParams, q2, v, q2d, sb=None, barrier=None):
     if barrier is not None:
         q2, q2d, d, s2 = barrier((q2, q2d, d, s2))
     vd, va = v * d, cp.approach_v
+    edge = _to_quadrant_edge(q2, d)
+    va_f = speed_for(a_f, jnp.mod(d * (q2d - q2), 2 * jnp.pi), va)  # forward: on to q2d along d
+    va_b = speed_for(a_f, _to_quadrant_edge(q2, -d), va)  # backward: into the feeder behind
+    reach = coast_reach(cp, a_f, vd)
     feeder = (s2 >= 0) == (d > 0)
-    fast = vd > APPROACH_FAST * va
-    coast_q2d = jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd
-    coast_on = (vd >= va / 2) | (_to_quadrant_edge(q2, d) <= cp.approach_wait * vd)
-    forward = jnp.where(feeder, vd < va, fast)  # aim at +approach_v along d
+    fast = vd > APPROACH_FAST * va_f
+    coast_q2d = (jnp.abs(wrap(q2d - q2)) <= cp.approach_wait * vd) & (reach >= jnp.abs(wrap(q2d - q2)))
+    coast_on = jnp.where(a_f > 0, reach >= edge, vd >= va / 2) | ((edge <= cp.approach_wait * vd) & (reach >= edge))
+    forward = jnp.where(feeder, vd < va_f, fast)  # aim at +approach_v along d
     sb = s_b(q2, v, q2d) if sb is None else sb
-    backward = ~feeder & ~fast & jnp.where(vd > 0, ~jnp.where(sb, coast_q2d, coast_on), -vd < va)
+    backward = ~feeder & ~fast & jnp.where(vd > 0, ~jnp.where(sb, coast_q2d, coast_on), -vd < va_b)
     room = (v == 0) | (_to_quadrant_edge(q2, jnp.sign(v)) >= jnp.abs(v) * approach_period(cp, v))
     effective = (jnp.abs(s2) >= APPROACH_SIN_MIN) | (jnp.abs(v) < va / 10)  # not at an edge, or stalled
-    return (forward | backward) & room & effective, jnp.where(forward, d, -d) * va - v
+    return (forward | backward) & room & effective, jnp.where(forward, d * va_f, -d * va_b) - v
 
 
 def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt):
@@ -330,8 +376,14 @@ def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt
     """
     T = _even_steps(approach_period(cp, v), dt)
     q_mid = q2 + v * T / 2  # the cycle's mid-angle
-    s2 = jnp.maximum(jnp.abs(sincos(2 * q_mid)[0]), APPROACH_SIN_MIN)
+    sin2 = sincos(2 * q_mid)[0]
+    s2 = jnp.maximum(jnp.abs(sin2), APPROACH_SIN_MIN)
     N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, st), pvp_params(arm).N)
+    # with passive-joint friction (§7.8) the cycle also makes up what the friction takes; a
+    # change the cycle cannot give (the friction does more than asked) gets no amplitude
+    a_f = friction_decel(cp, arm)
+    dv_c = dv + jnp.sign(v) * friction_loss(cp, a_f, v, T)
+    dv = jnp.where(a_f > 0, jnp.where(dv_c * sin2 > 0, jnp.abs(dv_c), 0.0), dv)
     A = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
     return _cycle(st, APPROACH, t, T, A, v, _predicted_dv(N, A, T, q_mid), n_approach=st.n_approach + 1)
 
@@ -357,6 +409,7 @@ class ModeEvents(NamedTuple):
     q2: jnp.ndarray  # the PL angle and velocity it is judged by (:func:`settled_pl`)
     v: jnp.ndarray
     sb: jnp.ndarray  # S_b holds for them (no margin)
+    a_f: jnp.ndarray  # the PL's deceleration by the friction the controller assumes (friction_decel)
     ask: jnp.ndarray  # STAGE1 with S_a, no switch, approach on: approach_push decides on a cycle
     dv: jnp.ndarray  # velocity change an approach cycle aims for (:func:`approach_push`)
     learn: jnp.ndarray  # a cycle ended whose velocity change updates the learned gain
@@ -396,19 +449,28 @@ def mode_events(
         q2, v, e, cycle_end, sa = barrier((q2, v, e, cycle_end, sa))
     sb = s_b(q2, v, q2d)
     approach_on = cp.approach > 0
-    unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | (jnp.abs(v) > APPROACH_FAST * cp.approach_v)
+    a_f = friction_decel(cp, arm)
+    reach = coast_reach(cp, a_f, v)  # inf without friction
+    too_fast = jnp.abs(v) > APPROACH_FAST * speed_for(a_f, jnp.abs(e), cp.approach_v)
+    unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | too_fast | (reach < jnp.abs(e))
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
     if barrier is not None:
         sb, switch = barrier((sb, switch))
     ask = (st.mode == STAGE1) & sa & ~switch & approach_on
-    push, dv = when(approaching, lambda: approach_push(cp, q2, v, q2d, sb), (jnp.zeros((), bool), jnp.zeros_like(v)))
+    push, dv = when(
+        approaching, lambda: approach_push(cp, q2, v, q2d, sb, a_f), (jnp.zeros((), bool), jnp.zeros_like(v))
+    )
     steer_end = cycle_end & (st.mode == STEER)
-    at_rest = (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v)
-    drifted = (st.mode == DONE) & ((jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
+    # with friction the PL is judged by where it will come to rest (§7.8)
+    rest = jnp.abs(e + jnp.sign(v) * jnp.where(a_f > 0, reach, 0.0))
+    at_rest = jnp.where(a_f > 0, rest <= cp.tol_q / 4, (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v))
+    off = jnp.where(a_f > 0, rest > cp.tol_q / 2, (jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
+    drifted = (st.mode == DONE) & off
     return ModeEvents(
         q2=q2,
         v=v,
         sb=sb,
+        a_f=a_f,
         ask=ask,
         dv=dv,
         learn=steer_end | (cycle_end & (st.mode == APPROACH) & (cp.adapt_approach > 0)),
@@ -438,7 +500,7 @@ def any_event(ev: ModeEvents):
 def apply_events(arm: Arm, cp: ControlParams, st: SteerState, t, q2d, dt, ev: ModeEvents) -> SteerState:
     """The state after the events ``ev`` of :func:`mode_events`: the learned gain, a new
     steering or approach cycle, the mode. Exactly ``st`` where :func:`any_event` is False."""
-    st = st._replace(gain=jnp.where(ev.learn, learned_gain(cp, st, ev.v), st.gain))
+    st = st._replace(gain=jnp.where(ev.learn, learned_gain(cp, st, ev.v, ev.a_f), st.gain))
     started = start_cycle(arm, cp, st, t, ev.q2, ev.v, q2d, dt)
     approaching = approach_cycle(arm, cp, st, t, ev.q2, ev.v, ev.dv, dt)
     new = SteerState(

@@ -187,6 +187,22 @@ CONTROL = (
         robust=True,
     ),
     _p(
+        "pl_coulomb",
+        0.0,
+        "N m",
+        "Coulomb friction of the passive joint the controller assumes: approach speeds, the switch, "
+        "the cycles and the stop rule plan with the PL's coasting against it; 0 = a frictionless PL (§7.8)",
+        lo=0,
+    ),
+    _p(
+        "pl_coulomb_v",
+        0.01,
+        "rad/s",
+        "velocity scale of that friction, cf tanh(qd / pl_coulomb_v) (§7.8)",
+        lo=0,
+        lo_open=True,
+    ),
+    _p(
         "fit_period",
         False,
         "",

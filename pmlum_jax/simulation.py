@@ -435,6 +435,7 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
             events.v,
             scn.q_d[:, -1],
             events.sb,
+            events.a_f,
             token=token,
             lanes=APPROACH_LANES,
         )

@@ -1,6 +1,6 @@
-"""The remedies of docs/method.md §7.5-7.7 for model error and sensing: the gain learned from
-approach cycles and its bound, the period fitted to the amplitude cap, the state observer and
-the delay prediction."""
+"""The remedies of docs/method.md §7.5-7.9 for model error, sensing and passive-joint friction:
+the gain learned from approach cycles and its bound, the period fitted to the amplitude cap, the
+state observer, the delay prediction, and planning with the PL's friction."""
 
 from __future__ import annotations
 
@@ -166,3 +166,60 @@ def test_the_prediction_carries_a_delayed_reading_to_now_with_the_commanded_acce
 def test_bad_remedy_settings_are_refused_in_one_line(options, message):
     with pytest.raises(UserError, match=message):
         pj.simulate(pj.make_scenario(pj.preset("AAP1"), [0.7, 0.6, 0.8], Q_D, dt=0.01, **options), 1.0)
+
+
+# --- passive-joint friction the controller plans with (§7.8) --------------------------------
+
+
+@pytest.mark.parametrize("v0, rtol", [(0.005, 0.02), (0.01, 0.02), (0.05, 1e-4), (0.1, 1e-8)])
+def test_the_coast_reach_is_how_far_the_tanh_friction_lets_a_pl_coast(v0, rtol):
+    """solve_ivp of ``v' = -a_f tanh(v / v_s)`` to rest against :func:`coast_reach`."""
+    cp = _cp(pl_coulomb=1e-4)
+    a_f = float(C.friction_decel(cp, pj.preset("AAP1")))
+    assert a_f == pytest.approx(1e-4 / float(pvp_params(pj.preset("AAP1")).b2))
+    vs = float(cp.pl_coulomb_v)
+    ode = solve_ivp(lambda t, x: [x[1], -a_f * np.tanh(x[1] / vs)], (0, 3000), [0.0, v0], rtol=1e-11, atol=1e-15)
+    assert float(C.coast_reach(cp, a_f, v0)) == pytest.approx(ode.y[0, -1], rel=rtol)
+    assert float(C.coast_reach(cp, 0.0, v0)) == np.inf  # a frictionless PL coasts on
+
+
+def test_the_friction_aware_approach_aims_at_the_speed_that_coasts_to_q2d():
+    cp = _cp(approach=True, pl_coulomb=1e-4)
+    a_f = float(C.friction_decel(cp, pj.preset("AAP1")))
+    q2d, q2 = -1.8456, -1.2  # q2 in the feeder quadrant next to S_b (d = -1), the PL at rest
+    push, dv = C.approach_push(cp, q2, 0.0, q2d, a_f=a_f)
+    dist = q2 - q2d  # along d = -1 from q2 to q2d
+    assert bool(push) and float(dv) == pytest.approx(-np.sqrt(cp.approach_v**2 + 2 * a_f * dist))
+    push0, dv0 = C.approach_push(cp, q2, 0.0, q2d)  # no friction assumed: approach_v
+    assert bool(push0) and float(dv0) == -float(cp.approach_v)
+
+
+def test_a_friction_aware_cycle_leaves_the_friction_its_share():
+    arm, q2d = pj.preset("AAP1"), -1.8456
+    cp = _cp(pl_coulomb=1e-4, A_max=1e3)
+    a_f, N = float(C.friction_decel(cp, arm)), float(pvp_params(arm).N)
+    st = C.start_cycle(arm, cp, _state(), 0.0, -1.75, -0.05, q2d, 0.001)
+    T, speed, eta2 = float(st.T), 0.05, float(cp.eta2)
+    left = abs(q2d + 1.75) - speed * (1 + eta2) / 2 * T
+    loss = float(C.friction_loss(cp, a_f, (1 + eta2) / 2 * speed, T))
+    want = -(max(eta2 * speed, np.sqrt(2 * a_f * left)) - speed + loss)  # the cycle's own change
+    assert float(st.dv_pred) == pytest.approx(want, rel=1e-9) and want > 0  # braking a PL moving -
+    slow = C.start_cycle(arm, cp, _state(), 0.0, -1.84, -1e-3, q2d, 0.001)  # the friction brakes enough
+    frictionless = C.start_cycle(arm, _cp(A_max=1e3), _state(), 0.0, -1.84, -1e-3, q2d, 0.001)
+    assert float(slow.A) == 0.0 and float(frictionless.A) > 0 and N > 0
+
+
+@pytest.mark.slow  # 2 x 40 rows of 200 s at dt = 2 ms
+def test_planning_with_the_passive_friction_converges_rows_the_frictionless_plan_loses():
+    import dataclasses
+
+    from analysis import robustness as R
+    from pmlum_jax.sweep import run_sweep
+
+    c = next(c for c in R.CRITERIA if c.key == "passive_coulomb")
+    d = R.definition(dataclasses.replace(c, levels=(1e-4,)), "robust", False)
+    d["run"]["samples"] = 10
+    plain = run_sweep(d, progress=False)
+    aware = run_sweep(dict(d, base=dict(d["base"], pl_coulomb=1e-4)), progress=False)
+    ok = [R.success(df, 200.0).mean() for df in (plain, aware)]
+    assert ok[0] <= 0.1 and ok[1] >= 0.3
