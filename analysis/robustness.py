@@ -232,7 +232,7 @@ def definition(c: Criterion, profile: str, quick: bool, extra=None, label: str =
     axes = {k: v for k, v in d["axes"].items() if k not in c.replaces}
     for name in c.axes:
         axes[name] = {"values": list(levels)} | ({"zip": "level"} if len(c.axes) > 1 else {})
-    base = dict(d["base"], **c.base, **PROFILES[profile], **(extra or {}))
+    base = {**d["base"], **c.base, **PROFILES[profile], **(extra or {})}
     run = dict(d["run"], samples=1 if quick else 50) | ({"t_final": 30.0} if quick else {})
     if c.dt:
         run["dt"] = c.dt
@@ -442,16 +442,24 @@ def run_remedies(criteria, tables, quick: bool, work) -> list[dict]:
             if extra is None:
                 t[side], defs[side] = tables[(key, "robust")], definition(c, "robust", quick)
                 continue
-            d = definition(c, "robust", quick, extra, f"_remedy{i}_{side}")
-            if follow is not None and side == "with":
-                for name in (c.axes[0], follow):
-                    d["axes"][name] = {"values": d["axes"][c.axes[0]]["values"], "zip": "level"}
+            d = remedy_definition(c, i, side, extra, follow if side == "with" else None, quick)
             df = run_sweep(d, out=None if work is None else work / d["name"], progress=not quick)
             t[side], defs[side] = by_level(c, df, d["run"]["t_final"]), d
         rates = cost(defs["without"], defs["with"], quick)
         long = pd.concat([t[s].assign(side=s) for s in t], ignore_index=True).assign(criterion=key, remedy=label)
         out.append(dict(criterion=c, label=label, tables=t, rates=rates, long=long))
     return out
+
+
+def remedy_definition(c: Criterion, i: int, side: str, extra: dict, follow, quick: bool) -> dict:
+    """The criterion's sweep for remedy ``i`` of :data:`REMEDIES` (``side``: without or with
+    it): the robust profile and ``extra``; ``follow``: a controller option zipped to the
+    criterion's axis, so that it takes the level row by row."""
+    d = definition(c, "robust", quick, extra, f"_remedy{i}_{side}")
+    if follow is not None:
+        for name in (c.axes[0], follow):
+            d["axes"][name] = {"values": d["axes"][c.axes[0]]["values"], "zip": "level"}
+    return d
 
 
 def cost(without: dict, with_: dict, quick: bool) -> tuple:

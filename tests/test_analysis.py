@@ -269,6 +269,24 @@ def test_every_robustness_criterion_is_a_valid_sweep():
     assert len(load_definition(robustness.hardware_definition("robust", quick=False)).rows) == 200
 
 
+def test_every_remedy_of_the_robustness_page_is_a_valid_sweep():
+    """Each remedy's sweeps load with the criterion's rows; a followed option takes the level."""
+    from analysis import robustness
+    from pmlum_jax.sweep import load_definition
+
+    by_key = {c.key: c for c in robustness.CRITERIA}
+    for i, (key, _, without, with_, follow) in enumerate(robustness.REMEDIES):
+        c = by_key[key]
+        for side, extra in (("without", without), ("with", with_)):
+            if extra is None:
+                continue
+            d = robustness.remedy_definition(c, i, side, extra, follow if side == "with" else None, quick=False)
+            rows = load_definition(d).rows
+            assert len(rows) == 200 * len(c.levels)
+            if follow is not None and side == "with":
+                assert (rows[follow] == rows[c.axes[0]]).all()
+
+
 def test_the_hardware_section_of_the_performance_page_is_replaced_in_place():
     from analysis.bench import HARDWARE_MARK, splice_hardware
 
