@@ -116,9 +116,13 @@ def test_the_tuned_file_with_a_profile_flag_builds_its_case():
     from pmlum_jax.cli.simulate import case_from_args
 
     argv = ["simulate", "--preset", "AAP1", "--case", "A", "--profile", "robust"]
-    a = build_parser().parse_args([*argv, "--params", str(ROOT / "docs/tuning/paper_AAP1.toml")])
+    from pmlum_jax.sweep import read_params
+
+    path = ROOT / "docs/tuning/paper_AAP1.toml"
+    a = build_parser().parse_args([*argv, "--params", str(path)])
     scn, meta = case_from_args(a)
-    assert meta["profile"] == "robust" and float(scn.ctrl.eta1) == 0.6603  # the file's value
+    eta1 = read_params(path)["eta1"]
+    assert meta["profile"] == "robust" and float(scn.ctrl.eta1) == eta1 != 0.7  # the file's value
 
 
 # ----------------------------------------------------------------------------- roa's eta
