@@ -432,7 +432,9 @@ def mode_events(
     cycle the PL is re-measured: at rest at q2d (``stop_q``, ``stop_v``) -> DONE; S_b holds
     -> next cycle; otherwise back to STAGE1 (links held). An approach cycle always ends in
     STAGE1. In DONE the links are held; a PL that drifts more than half the tolerance from
-    q2d is steered again (a cycle if S_b holds, else STAGE1).
+    q2d is steered again (a cycle if S_b holds, else STAGE1). With ``pl_coulomb`` (§7.8) the
+    switch also asks that the PL's coasting reach gets it to q2d, and "at rest" and "drifted"
+    judge the point where the friction will stop it (within ``tol_q / 4``, beyond ``tol_q / 2``).
 
     ``approaching`` False: :func:`approach_push` is not evaluated, ``approach`` is False and
     ``dv`` 0; the caller decides the approach cycles of the trajectories that ``ask`` for
