@@ -142,3 +142,32 @@ def splice(page: str, marks: tuple, section: str, anchor: str | None = None) -> 
         head, rest = page.split(anchor, 1)
         return head + section + "\n\n" + anchor + rest
     return page.rstrip("\n") + "\n\n" + section + "\n"
+
+
+def time_in_turns(definitions: dict, rows: int, steps: int, rounds: int) -> dict:
+    """``{label: (first call s, [rate of each round])}`` for each sweep definition of
+    ``definitions`` (label -> anything :func:`pmlum_jax.sweep.load_definition` takes): its first
+    ``rows`` rows as one ``rollout_batch`` of ``steps`` steps, called once (compile included),
+    then timed in turns over ``rounds`` rounds, so that a change of load hits all alike; rates
+    in trajectory-steps per second."""
+    import time
+
+    import jax
+
+    from pmlum_jax.simulation import rollout_batch
+    from pmlum_jax.sweep import load_definition, rows_scenario
+
+    calls = {}
+    for label, raw in definitions.items():
+        d = load_definition(raw)
+        scn, n = rows_scenario(d, d.rows.iloc[:rows])
+        t = time.perf_counter()
+        jax.block_until_ready(rollout_batch(scn, steps))
+        calls[label] = (scn, n, time.perf_counter() - t)
+    rates = {label: [] for label in calls}
+    for _ in range(rounds):
+        for label, (scn, n, _) in calls.items():
+            t = time.perf_counter()
+            jax.block_until_ready(rollout_batch(scn, steps))
+            rates[label].append(n * steps / (time.perf_counter() - t))
+    return {label: (calls[label][2], rates[label]) for label in calls}

@@ -48,7 +48,7 @@ from pmlum_jax.simulation import make_scenario, n_steps_for, rollout, rollout_ba
 from pmlum_jax.sweep import load_definition, run_sweep
 
 from . import hlo
-from ._common import DOCS, ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser, splice
+from ._common import DOCS, ROOT, Timer, cpu, footer, machine_line, md, out_dir, parser, splice, time_in_turns
 
 NAME = "performance"
 NOTES = DOCS / NAME / "notes.md"  # the hand-written part of the page
@@ -729,35 +729,25 @@ def bench_hardware(rows: int = 1024, steps: int = 1000, rounds: int = 5) -> pd.D
     point where the file has fewer), ``steps`` steps, timed in turns over ``rounds`` rounds:
     the median rate and the median over rounds of its ratio to the ideal loop's."""
     from pmlum_jax.sweep import read_toml
-    from pmlum_jax.sweep.rows import rows_scenario
 
-    runs = {}
+    definitions = {}
     for label, name in HARDWARE_SWEEPS.items():
         raw = read_toml(ROOT / "sweeps" / f"{name}.toml")
         raw["run"] = dict(raw["run"], samples=-(-rows // 4))  # four disturbance levels
-        d = load_definition(raw)
-        scn = rows_scenario(d, d.rows.iloc[:rows])[0]
-        t = time.perf_counter()
-        jax.block_until_ready(rollout_batch(scn, steps))
-        runs[label] = (scn, time.perf_counter() - t)
-    rates = {label: [] for label in runs}
-    for _ in range(rounds):
-        for label, (scn, _) in runs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(rollout_batch(scn, steps))
-            rates[label].append(rows * steps / (time.perf_counter() - t))
-    ideal = np.array(rates[next(iter(runs))])
+        definitions[label] = raw
+    runs = time_in_turns(definitions, rows, steps, rounds)
+    ideal = np.array(next(iter(runs.values()))[1])
     return pd.DataFrame(
         [
             {
                 "loop": label,
                 "rows": rows,
-                "first call s (compile and one run)": runs[label][1],
+                "first call s (compile and one run)": first,
                 "traj-steps/s (median)": float(np.median(r)),
                 "x ideal loop (median of rounds)": float(np.median(np.array(r) / ideal)),
                 "x ideal loop (range of rounds)": _range(np.array(r) / ideal),
             }
-            for label, r in rates.items()
+            for label, (first, r) in runs.items()
         ]
     )
 

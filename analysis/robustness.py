@@ -24,7 +24,7 @@ from pmlum_jax.params import MODEL_ERROR_REMEDIES, robust_entries
 from pmlum_jax.report import wilson_interval
 from pmlum_jax.sweep import read_params, read_toml, run_sweep
 
-from ._common import DOCS, SWEEPS, Timer, fmt, footer, md, out_dir, parser, save, splice, work_dir
+from ._common import DOCS, SWEEPS, Timer, fmt, footer, md, out_dir, parser, save, splice, time_in_turns, work_dir
 
 NAME = "robustness"
 SAMPLED = {"control_period": 0.01}  # a 100 Hz loop, the fastest at the study's dt = 0.01 s
@@ -464,29 +464,10 @@ def remedy_definition(c: Criterion, i: int, side: str, extra: dict, follow, quic
 
 def cost(without: dict, with_: dict, quick: bool) -> tuple:
     """Trajectory-steps/s of the two sweeps' first :data:`COST_ROWS` rows over :data:`COST_STEPS`
-    steps, the median of :data:`COST_REPEATS` interleaved rounds (compiled first; in this process)."""
-    import time
-
-    import jax
-
-    from pmlum_jax.simulation import rollout_batch
-    from pmlum_jax.sweep import load_definition, rows_scenario
-
+    steps, the median of :data:`COST_REPEATS` rounds timed in turns (compiled first; in this process)."""
     steps, repeats = (50, 1) if quick else (COST_STEPS, COST_REPEATS)
-    scns = []
-    for raw in (without, with_):
-        d = load_definition(raw)
-        scn = rows_scenario(d, d.rows.iloc[:COST_ROWS])[0]
-        jax.block_until_ready(rollout_batch(scn, steps))
-        scns.append(scn)
-    times = [[], []]
-    for _ in range(repeats):
-        for i, scn in enumerate(scns):
-            t0 = time.perf_counter()
-            jax.block_until_ready(rollout_batch(scn, steps))
-            times[i].append(time.perf_counter() - t0)
-    n = min(COST_ROWS, len(d.rows)) * steps
-    return tuple(n / float(np.median(x)) for x in times)
+    runs = time_in_turns({"without": without, "with": with_}, COST_ROWS, steps, repeats)
+    return tuple(float(np.median(runs[side][1])) for side in ("without", "with"))
 
 
 def remedy_table(remedies: list) -> pd.DataFrame:

@@ -157,7 +157,7 @@ def fitted_period(cp: ControlParams, N, q20, v0, q2d):
     room = FIT_ROOM * jnp.abs(wrap(q2d - q20)) / jnp.abs((1 + cp.eta2) * v0 / 2)
     longer = jnp.minimum(jnp.cbrt(cube), room)
     ok = (cp.fit_period > 0) & (cube > 0) & jnp.isfinite(longer)  # in S_b, with a finite A_max
-    return jnp.where(ok, jnp.maximum(T, jnp.where(ok, longer, T)), T)
+    return jnp.maximum(T, jnp.where(ok, longer, T))
 
 
 def steering_amplitude(cp: ControlParams, N, T, q20, v0):

@@ -89,10 +89,10 @@ class Hardware(NamedTuple):
 class HwState(NamedTuple):
     """What the sampled loop carries from step to step: the controller's view of the state
     (held between updates), the delay buffer, the last measured angles, the held torque
-    command, the motors' torque, the held accelerations and the view's active velocities at the
-    last update (the disturbance observer's), the state observer's estimate ``(q, qd)`` at the
-    time of the latest reading and the accelerations commanded at the last updates (``a_buf[i]``
-    ``i + 1`` updates ago; :mod:`~pmlum_jax.estimator`)."""
+    command, the motors' torque, the view's active velocities at the last update (the
+    disturbance observer's), the state observer's estimate ``(q, qd)`` at the time of the
+    latest reading and the accelerations commanded at the last updates (``a_buf[i]`` ``i + 1``
+    updates ago, the one held now first; :mod:`~pmlum_jax.estimator`)."""
 
     view_q: jnp.ndarray
     view_qd: jnp.ndarray
@@ -100,7 +100,6 @@ class HwState(NamedTuple):
     q_last: jnp.ndarray
     cmd: jnp.ndarray
     tau_act: jnp.ndarray
-    v_hold: jnp.ndarray
     qd_prev: jnp.ndarray
     obs: tuple
     a_buf: jnp.ndarray
@@ -201,7 +200,7 @@ def init_state(hw: Hardware, q0, qd0) -> HwState:
     m = n - 1
     zero = jnp.zeros(m, q0.dtype)
     buf = (jnp.broadcast_to(q0, (D, n)), jnp.broadcast_to(qd0, (D, n)))
-    return HwState(q0, qd0, buf, q0, zero, zero, zero, qd0[:m], (q0, qd0), jnp.zeros((D, n), q0.dtype))
+    return HwState(q0, qd0, buf, q0, zero, zero, qd0[:m], (q0, qd0), jnp.zeros((D, n), q0.dtype))
 
 
 def prepare(hw: Hardware, n: int) -> Hardware:

@@ -526,7 +526,8 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
         v = C.active_accel(cp, st, h.view_q, h.view_qd, scn.q_d, plan)
         period = jnp.maximum(hw.period, 1) * scn.dt
         S = C.schur_active(M)
-        observed = C.observer_update(cp, st, c.d_hat, S, h.qd_prev, h.view_qd[:m], h.v_hold, h.v_hold, period)
+        held = h.a_buf[0, :m]  # the active accelerations held since the last update
+        observed = C.observer_update(cp, st, c.d_hat, S, h.qd_prev, h.view_qd[:m], held, held, period)
         d_hat = jnp.where(k > 0, observed, c.d_hat)  # kept only at an update (below)
         xi = loop.draws(hw, k, 2 * m + 2, m, flags.noisy)
         tau_a, qdd_p = C.pfl(M, H, v)
@@ -535,7 +536,7 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
 
     cmd, a, d_hat, Mp = C.when(flags.sampled, update, (h.cmd, h.a_buf[0], c.d_hat, c.Mp_prev))
     a_buf = jnp.concatenate([a[None], h.a_buf[:-1]])
-    keep = {"cmd": cmd, "v_hold": a[:m], "qd_prev": h.view_qd[:m], "a_buf": a_buf}
+    keep = {"cmd": cmd, "qd_prev": h.view_qd[:m], "a_buf": a_buf}
     h = h._replace(**{f: jnp.where(now, x, getattr(h, f)) for f, x in keep.items()})
     return h, jnp.where(now, d_hat, c.d_hat), jnp.where(now, Mp, c.Mp_prev)
 
