@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import identify
 from .model import Arm, mass_bias_terms, pvp_params
 from .params import ControlParams
 from .trig import from_parts, sincos, sincos_parts
@@ -34,6 +35,7 @@ class SteerState(NamedTuple):
     v_c: jnp.ndarray  # PL velocity at the start of the current cycle
     dv_pred: jnp.ndarray  # its velocity change predicted by eq. 36 (with ``gain``)
     gain: jnp.ndarray  # measured / predicted velocity change, learned over cycles (§7.5)
+    coef: jnp.ndarray  # the inertia coefficients c_ij (i <= j) identified online (§7.10, :mod:`~pmlum_jax.identify`)
 
 
 def when(flag, compute, skipped):
@@ -226,10 +228,25 @@ def _even_steps(T, dt):
     return 2 * dt * jnp.maximum(1.0, jnp.round(T / (2 * dt)))
 
 
-def _gain_N(arm: Arm, st: SteerState):
-    """N of the controller's model, scaled by the learned gain: the velocity change of a cycle
-    is proportional to (A N)^2 (eq. 36)."""
-    return pvp_params(arm).N * jnp.sqrt(st.gain)
+def model_pvp(arm: Arm, cp: ControlParams, st: SteerState | None = None):
+    """``(b2, N)`` of the controller's model (eq. 10), or with ``identify`` of the coefficients
+    identified in ``st``: ``b2 = c_mm``, ``N = c_{m-1,m} / c_mm`` (§7.10)."""
+    pvp = pvp_params(arm)
+    if st is None:
+        return pvp.b2, pvp.N
+    c = identify.coefficients(st.coef, arm.m.shape[0])
+    b2 = jnp.where(cp.identify > 0, c[-1][-1], pvp.b2)
+    return b2, jnp.where(cp.identify > 0, c[-2][-1] / c[-1][-1], pvp.N)
+
+
+def _model_N(arm: Arm, cp: ControlParams, st: SteerState):
+    return model_pvp(arm, cp, st)[1]
+
+
+def _gain_N(arm: Arm, cp: ControlParams, st: SteerState):
+    """:func:`_model_N` scaled by the learned gain: the velocity change of a cycle is
+    proportional to (A N)^2 (eq. 36)."""
+    return _model_N(arm, cp, st) * jnp.sqrt(st.gain)
 
 
 def _predicted_dv(N, A, T, q20):
@@ -245,12 +262,12 @@ def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt
     (:func:`learned_gain`).
     """
     q20 = wrap(q20)
-    N = _gain_N(arm, st)
+    N = _gain_N(arm, cp, st)
     T = _even_steps(fitted_period(cp, N, q20, v0, q2d), dt)
     A = steering_amplitude(cp, N, T, q20, v0)
     # with passive-joint friction (§7.8): brake to eta2 v0, or to the speed that still coasts to
     # q2d if that is more; the friction takes a_f T of it, the cycle the rest
-    a_f, speed = friction_decel(cp, arm), jnp.abs(v0)
+    a_f, speed = friction_decel(cp, arm, st), jnp.abs(v0)
     left = jnp.abs(wrap(q2d - q20)) - speed * (1 + cp.eta2) / 2 * T
     loss = friction_loss(cp, a_f, (1 + cp.eta2) / 2 * speed, T)
     share = jnp.sign(v0) * (jnp.maximum(cp.eta2 * speed, speed_for(a_f, left, 0.0)) - speed + loss)
@@ -307,11 +324,11 @@ def speed_for(a_f, dist, spare):
     return jnp.where(a_f > 0, jnp.sqrt(spare * spare + 2 * a_f * jnp.maximum(dist, 0.0)), spare)
 
 
-def friction_decel(cp: ControlParams, arm: Arm):
+def friction_decel(cp: ControlParams, arm: Arm, st: SteerState | None = None):
     """The PL's deceleration by the passive joint's Coulomb friction the controller assumes,
-    ``pl_coulomb / M_pp`` with ``M_pp = b2`` (eq. 10) of the controller's model (0: none
-    assumed, the paper's frictionless PL)."""
-    return cp.pl_coulomb / pvp_params(arm).b2
+    ``pl_coulomb / M_pp`` with ``M_pp = b2`` (eq. 10) of the controller's model
+    (:func:`model_pvp`; 0: none assumed, the paper's frictionless PL)."""
+    return cp.pl_coulomb / model_pvp(arm, cp, st)[0]
 
 
 def approach_period(cp: ControlParams, v):
@@ -378,10 +395,10 @@ def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt
     q_mid = q2 + v * T / 2  # the cycle's mid-angle
     sin2 = sincos(2 * q_mid)[0]
     s2 = jnp.maximum(jnp.abs(sin2), APPROACH_SIN_MIN)
-    N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, st), pvp_params(arm).N)
+    N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, cp, st), _model_N(arm, cp, st))
     # with passive-joint friction (§7.8) the cycle also makes up what the friction takes; a
     # change the cycle cannot give (the friction does more than asked) gets no amplitude
-    a_f = friction_decel(cp, arm)
+    a_f = friction_decel(cp, arm, st)
     dv_c = dv + jnp.sign(v) * friction_loss(cp, a_f, v, T)
     dv = jnp.where(a_f > 0, jnp.where(dv_c * sin2 > 0, jnp.abs(dv_c), 0.0), dv)
     A = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.abs(dv) / (T * s2)), cp.A_max)
@@ -392,7 +409,8 @@ def settled_pl(cp: ControlParams, q, qd, q_d, Mp):
     """The PL angle and velocity it will have once the active links are at rest at their
     targets (§7.5), to first order in their errors: the passive row conserves
     ``p = sum_j M_pj qd_j`` while the links move, so ``v_s = p / M_pp`` and each link moved by
-    ``-e_j`` shifts the PL by ``(M_pj / M_pp) e_j``. ``Mp``: the passive row of M. Without
+    ``-e_j`` shifts the PL by ``(M_pj / M_pp) e_j``. ``Mp``: the passive row of the
+    controller's M (with ``identify``, of the identified coefficients, §7.10). Without
     ``settled`` (the paper), the PL state as measured.
     """
     m = q.shape[0] - 1
@@ -451,7 +469,7 @@ def mode_events(
         q2, v, e, cycle_end, sa = barrier((q2, v, e, cycle_end, sa))
     sb = s_b(q2, v, q2d)
     approach_on = cp.approach > 0
-    a_f = friction_decel(cp, arm)
+    a_f = friction_decel(cp, arm, st)
     reach = coast_reach(cp, a_f, v)  # inf without friction
     too_fast = jnp.abs(v) > APPROACH_FAST * speed_for(a_f, jnp.abs(e), cp.approach_v)
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | too_fast | (reach < jnp.abs(e))

@@ -187,6 +187,15 @@ CONTROL = (
         robust=True,
     ),
     _p(
+        "identify",
+        False,
+        "",
+        "identify the arm's inertia coefficients online (least squares on every link's momentum balance) "
+        "and control with them: the PFL, N and the settled PL state; continuous control only (§7.10)",
+        "switch",
+        robust=True,
+    ),
+    _p(
         "pl_coulomb",
         0.0,
         "N m",
@@ -223,7 +232,7 @@ CONTROL = (
 )
 BY_NAME = {p.name: p for p in CONTROL}
 SCALARS = tuple(p.name for p in CONTROL if p.kind != "gains")
-MODEL_ERROR_REMEDIES = ("adapt_approach", "gain_max", "fit_period")  # in the robust profile since §7.5-7.6
+MODEL_ERROR_REMEDIES = ("adapt_approach", "gain_max", "fit_period", "identify")  # in the robust profile since §7.5-7.6, §7.10
 
 
 def robust_entries(leave_out=()) -> dict:

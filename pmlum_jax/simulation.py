@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import actuator, loop, perturbation, plant
+from . import actuator, identify, loop, perturbation, plant
 from . import controllers as C
 from .errors import UserError
 from .integrator import rk4_step
@@ -84,6 +84,7 @@ class Carry(NamedTuple):
     pl_cycle1: jnp.ndarray  # PL (angle, velocity) at the end of the first cycle
     diverged: jnp.ndarray
     d_hat: jnp.ndarray  # disturbance-observer estimate on the active joints (m,), N m, for the next step
+    ident: identify.Identification  # the online identification's state (identify; its estimate is steer.coef)
     Mp_prev: jnp.ndarray  # the passive row of the controller's M at the previous step start (n,)
     hw: loop.HwState | None = None  # the sampled loop's state (scn.hw given)
 
@@ -111,6 +112,8 @@ class Flags(NamedTuple):
     steering: jnp.ndarray  # some trajectory is in a cycle (u of eq. 33 is needed)
     disturbed: jnp.ndarray  # some trajectory has a disturbance or an observer estimate
     observing: jnp.ndarray  # some trajectory runs the disturbance observer (dob_tau > 0)
+    identifying: object = False  # some trajectory identifies its inertia coefficients (identify) ...
+    absorbing: object = False  # ... and this step ends an identification window (identify.WINDOW)
     # with a Hardware (scn.hw; else all False):
     continuous: object = False  # some trajectory evaluates its controller continuously (control_period 0)
     sampled: object = False  # some trajectory has a control update at this step
@@ -275,7 +278,10 @@ def _state_events(scn: Scenario, c: "Carry", t, barrier=None) -> "Carry":
 def _init(scn: Scenario) -> Carry:
     nan = jnp.full_like(scn.dt, jnp.nan)
     zero_i = jnp.zeros((), jnp.int32)
-    st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt))
+    coef, ident = identify.init(coefficient_terms(controller_arm(scn)), scn.q0, scn.qd0)
+    st = C.SteerState(
+        zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt), coef
+    )
     q20, v0, q2d = scn.q0[-1], scn.qd0[-1], scn.q_d[-1]
     steer = (scn.steer_start > 0) & C.s_b(q20, v0, q2d)
     # Rows that do not start steering get a start inside S_b (near q2d, moving towards it) in
@@ -311,6 +317,7 @@ def _init(scn: Scenario) -> Carry:
         jnp.full(2, nan, scn.dt.dtype),
         jnp.zeros((), bool),
         jnp.zeros(m, scn.dt.dtype),
+        ident,
         mass_and_bias(controller_arm(scn), scn.q0, scn.qd0)[0][-1],
         None if scn.hw is None else loop.init_state(scn.hw, scn.q0, scn.qd0),
     )
@@ -399,6 +406,37 @@ def _observe(scn: Scenario, st: C.SteerState, d_hat, M_ctrl, qd_a0, v0, new: Car
     return C.observer_update(scn.ctrl, st, d_hat, S, qd_a0, new.qd[:m], jnp.stack(v0), jnp.stack(v_end), scn.dt)
 
 
+def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, tau, k, flags: Flags, barrier) -> Carry:
+    """``new`` with the step from ``old`` under the applied torques ``tau`` added to the
+    identification's window, and at a window's end the estimate updated
+    (:mod:`~pmlum_jax.identify`), where ``identify`` is on and the controller sees the true
+    state and knows the torque it applies (a continuous row: a sampled one keeps its model,
+    docs/method.md §7.10)."""
+    ident = identify.accumulate(old.ident, old.q, old.qd, tau, scn.dt)
+    usable, ident = C.when(
+        flags.absorbing, lambda: identify.absorb(ident, new.q, new.qd, scn.dt, barrier), (jnp.zeros((), bool), ident)
+    )
+    on = usable & (scn.ctrl.identify > 0)
+    if scn.hw is not None:
+        on = on & (scn.hw.period == 0)
+    return new._replace(steer=new.steer._replace(coef=jnp.where(on, ident.estimate, st.coef)), ident=ident)
+
+
+def _controller_coef(scn: Scenario, st: C.SteerState, coef, flags: Flags):
+    """``coef`` (plant, controller) with the controller's coefficients those identified in
+    ``st`` where ``identify`` is on (§7.10); unchanged with the exact model."""
+    if scn.arm_ctrl is None:
+        return coef
+    model = coefficient_terms(scn.arm_ctrl) if coef[1] is None else coef[1]
+    n = len(model)
+
+    def identified():
+        c = identify.coefficients(st.coef, n)
+        return [[jnp.where(scn.ctrl.identify > 0, c[i][j], model[i][j]) for j in range(n)] for i in range(n)]
+
+    return coef[0], C.when(flags.identifying, identified, model)
+
+
 def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
     """One step of the whole batch (a leading axis on every leaf of ``scn`` and ``c``).
 
@@ -447,6 +485,8 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
         steering=_any(_cycling(st)),
         disturbed=_any(scn.dist != 0) | _any(c.d_hat != 0),
         observing=_any(cp.dob_tau > 0),
+        identifying=_any(cp.identify > 0),
+        absorbing=_any(cp.identify > 0) & ((k + 1) % identify.WINDOW == 0),
     )
     if scn.hw is not None:
         hw = scn.hw
@@ -474,6 +514,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     t = k * dt
     m = scn.q0.shape[0] - 1
     finish = _book(scn, c, ev, st, t)
+    coef = _controller_coef(scn, st, coef, flags)
     # the cycle's input at the three stage times, once (every stage selects the half-cycle by the midpoint)
     t_mid = t + dt / 2
     zero = jnp.zeros_like(t)
@@ -496,6 +537,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     new = finish((q, qd), tau_a, M_ctrl[-1])
     observing = flags.observing if scn.hw is None else flags.observing & flags.continuous
     new = new._replace(d_hat=C.when(observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat))
+    new = C.when(flags.identifying, lambda: _identify(scn, st, c, new, tau, k, flags, barrier), new)
     if scn.hw is not None:  # a sampled row keeps what its update decided
         sampled = scn.hw.period > 0
         new = new._replace(
@@ -535,6 +577,7 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
         return cmd, jnp.stack(v + [qdd_p]), d_hat, jnp.stack(M[-1])
 
     cmd, a, d_hat, Mp = C.when(flags.sampled, update, (h.cmd, h.a_buf[0], c.d_hat, c.Mp_prev))
+
     a_buf = jnp.concatenate([a[None], h.a_buf[:-1]])
     keep = {"cmd": cmd, "qd_prev": h.view_qd[:m], "a_buf": a_buf}
     h = h._replace(**{f: jnp.where(now, x, getattr(h, f)) for f, x in keep.items()})

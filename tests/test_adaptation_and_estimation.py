@@ -26,7 +26,9 @@ def _cp(profile="paper", **kw):
 
 def _state(**kw):
     nan = jnp.nan
-    st = C.SteerState(jnp.int32(C.STAGE1), nan, nan, nan, jnp.int32(0), jnp.int32(0), nan, nan, jnp.float64(1.0))
+    st = C.SteerState(
+        jnp.int32(C.STAGE1), nan, nan, nan, jnp.int32(0), jnp.int32(0), nan, nan, jnp.float64(1.0), jnp.zeros(6)
+    )
     return st._replace(**{k: jnp.asarray(v) for k, v in kw.items()})
 
 
