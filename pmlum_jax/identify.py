@@ -34,20 +34,26 @@ SETTLED = 0.02  # an estimate is used once it moved less than this (relative) ov
 BOX = 3.0  # ... and every coefficient lies within a factor BOX of the model's
 
 
+class Window(NamedTuple):
+    """The current window: its start state and its running integrals of the velocity terms
+    (one per pair i < j) and of the generalised forces (one per link)."""
+
+    q0: jnp.ndarray
+    qd0: jnp.ndarray
+    sin_int: jnp.ndarray
+    force_int: jnp.ndarray
+
+
 class Identification(NamedTuple):
     """The model's coefficients, the latest estimate and its square-root information pair
     ``S estimate = z`` (in units of the equations' noise, :data:`NOISE`), and the current
-    window: its start state and its running integrals of the velocity terms (one per pair
-    i < j) and of the generalised forces (one per link)."""
+    :class:`Window` (apart: it changes at every step, the rest once per window)."""
 
     model: jnp.ndarray
     estimate: jnp.ndarray
     S: jnp.ndarray
     z: jnp.ndarray
-    q0: jnp.ndarray
-    qd0: jnp.ndarray
-    sin_int: jnp.ndarray
-    force_int: jnp.ndarray
+    window: Window
 
 
 def _pairs(n, strict=False):
@@ -62,8 +68,12 @@ def init(coef, q, qd):
     theta = jnp.stack([coef[i][j] for i, j in _pairs(n)])
     S = jnp.diag(NOISE / (PRIOR * theta))
     zero = jnp.zeros_like(theta[0])
-    sin_int = jnp.stack([zero] * len(_pairs(n, True)))
-    return theta, Identification(theta, theta, S, S @ theta, q, qd, sin_int, jnp.zeros_like(q))
+    return theta, Identification(theta, theta, S, S @ theta, _window(q, qd))
+
+
+def _window(q, qd):
+    n = q.shape[0]
+    return Window(q, qd, jnp.zeros((len(_pairs(n, True)),), q.dtype), jnp.zeros_like(q))
 
 
 def coefficients(theta, n):
@@ -72,28 +82,30 @@ def coefficients(theta, n):
     return [[at[(min(i, j), max(i, j))] for j in range(n)] for i in range(n)]
 
 
-def _trig(q, qd):
-    """``cos(theta_i - theta_j)``, ``sin(theta_j - theta_i)`` (lists of lists) and ``w``."""
-    n = q.shape[0]
-    sp, cp = relative_trig(q)
+def _trig(q, qd, trig=None):
+    """``cos(theta_i - theta_j)``, ``sin(theta_j - theta_i)`` (lists of lists) and ``w``;
+    ``trig``: :func:`~pmlum_jax.model.relative_trig` of ``q`` when already computed."""
+    n = qd.shape[0]
+    sp, cp = relative_trig(q) if trig is None else trig
     cos = [[cp[i] * cp[j] + sp[i] * sp[j] for j in range(n)] for i in range(n)]
     sin = [[sp[j] * cp[i] - cp[j] * sp[i] for j in range(n)] for i in range(n)]
     return cos, sin, _prefix_sums([qd[i] for i in range(n)])
 
 
-def _velocity_terms(q, qd):
+def _velocity_terms(q, qd, trig=None):
     """``sin(theta_j - theta_i) w_i w_j`` for each pair i < j (an array)."""
-    _, sin, w = _trig(q, qd)
-    return jnp.stack([sin[i][j] * w[i] * w[j] for i, j in _pairs(q.shape[0], True)])
+    _, sin, w = _trig(q, qd, trig)
+    return jnp.stack([sin[i][j] * w[i] * w[j] for i, j in _pairs(qd.shape[0], True)])
 
 
-def accumulate(ident: Identification, q, qd, tau, h) -> Identification:
-    """The window's integrals after a step of length ``h`` from ``(q, qd)`` with the joint
-    torques ``tau`` (n,) applied from its start (the rectangle rule for both; :func:`absorb`
-    turns the velocity terms' sum into the trapezoid rule)."""
-    n = q.shape[0]
+def accumulate(win: Window, trig, qd, tau, h) -> Window:
+    """The window's integrals after a step of length ``h`` from the state with orientations
+    ``trig`` (:func:`~pmlum_jax.model.relative_trig` of its angles) and velocities ``qd``,
+    with the joint torques ``tau`` (n,) applied from its start (the rectangle rule for both;
+    :func:`absorb` turns the velocity terms' sum into the trapezoid rule)."""
+    n = qd.shape[0]
     force = jnp.stack([tau[i] - (tau[i + 1] if i + 1 < n else 0.0) for i in range(n)])
-    return ident._replace(sin_int=ident.sin_int + h * _velocity_terms(q, qd), force_int=ident.force_int + h * force)
+    return win._replace(sin_int=win.sin_int + h * _velocity_terms(None, qd, trig), force_int=win.force_int + h * force)
 
 
 def absorb(ident: Identification, q, qd, h, barrier=None):
@@ -107,11 +119,11 @@ def absorb(ident: Identification, q, qd, h, barrier=None):
     pass through (the batched step's fusion barrier: XLA would recompute the whole chain of
     rotations in every output; the result is the same)."""
     barrier = barrier or (lambda x: x)
-    n = q.shape[0]
-    cos0, _, w0 = _trig(ident.q0, ident.qd0)
+    n, win = q.shape[0], ident.window
+    cos0, _, w0 = _trig(win.q0, win.qd0)
     cos1, _, w1 = _trig(q, qd)
     # the trapezoid rule from the rectangle sums: + h/2 (last - first)
-    sin_int = ident.sin_int + h / 2 * (_velocity_terms(q, qd) - _velocity_terms(ident.q0, ident.qd0))
+    sin_int = win.sin_int + h / 2 * (_velocity_terms(q, qd) - _velocity_terms(win.q0, win.qd0))
     pair = {p: k for k, p in enumerate(_pairs(n, True))}
     k = ident.S.shape[0]
     S, z = [[ident.S[i, j] for j in range(k)] for i in range(k)], [ident.z[i] for i in range(k)]
@@ -126,7 +138,7 @@ def absorb(ident: Identification, q, qd, h, barrier=None):
             # sin(theta_j - theta_i) w_i w_j, integrated: +the pair's integral for i < j, - for i > j
             phi.append(moved if i == j else moved - (1 if i < j else -1) * sin_int[pair[(min(i, j), max(i, j))]])
         wt = (PASSIVE_WEIGHT if i == n - 1 else 1.0) / NOISE
-        phi, y = [x * wt for x in phi], ident.force_int[i] * wt
+        phi, y = [x * wt for x in phi], win.force_int[i] * wt
         for r in range(k):  # Givens rotations: S stays upper triangular
             norm = jnp.sqrt(S[r][r] ** 2 + phi[r] ** 2)
             c, s = S[r][r] / norm, phi[r] / norm
@@ -139,5 +151,4 @@ def absorb(ident: Identification, q, qd, h, barrier=None):
     S, theta = jnp.stack([jnp.stack(row) for row in S]), jnp.stack(theta)
     settled = jnp.all(jnp.abs(theta - ident.estimate) <= SETTLED * jnp.abs(theta))
     plausible = jnp.all((theta >= ident.model / BOX) & (theta <= ident.model * BOX))
-    new = ident._replace(estimate=theta, S=S, z=jnp.stack(z), q0=q, qd0=qd)
-    return settled & plausible, new._replace(sin_int=jnp.zeros_like(ident.sin_int), force_int=jnp.zeros_like(q))
+    return settled & plausible, ident._replace(estimate=theta, S=S, z=jnp.stack(z), window=_window(q, qd))

@@ -173,7 +173,7 @@ def _dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, token, flags: 
         tau_a = [tau_a[i] - d_hat[i] for i in range(n - 1)]
         rhs = barrier([tau_a[i] + d[i] - H[i] for i in range(n - 1)] + [d[-1] - H[-1]])
         qdd = jnp.stack(solve_terms(M, rhs))
-    return barrier(qdd), tau_a, v, M_ctrl
+    return barrier(qdd), tau_a, v, M_ctrl, trig
 
 
 def _terms(arm, q, qd, coef, barrier):
@@ -210,7 +210,7 @@ def _hw_dynamics(t, x, plan, scn: Scenario, st: C.SteerState, d_hat, barrier, fl
     d = jnp.where(t >= scn.dist_t0, scn.dist, 0.0)
     rhs = barrier([tau[i] + d[i] - H[i] + p[i] - f[i] for i in range(n - 1)] + [d[-1] - H[-1] + p[-1] - f[-1]])
     qdd = jnp.stack(solve_terms(M, rhs))
-    return barrier(qdd), [tau[i] for i in range(n - 1)], [v[i] for i in range(n - 1)], M_ctrl
+    return barrier(qdd), [tau[i] for i in range(n - 1)], [v[i] for i in range(n - 1)], M_ctrl, trig
 
 
 def _coefficients(scn: Scenario):
@@ -406,20 +406,24 @@ def _observe(scn: Scenario, st: C.SteerState, d_hat, M_ctrl, qd_a0, v0, new: Car
     return C.observer_update(scn.ctrl, st, d_hat, S, qd_a0, new.qd[:m], jnp.stack(v0), jnp.stack(v_end), scn.dt)
 
 
-def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, tau, k, flags: Flags, barrier) -> Carry:
-    """``new`` with the step from ``old`` under the applied torques ``tau`` added to the
-    identification's window, and at a window's end the estimate updated
-    (:mod:`~pmlum_jax.identify`), where ``identify`` is on and the controller sees the true
-    state and knows the torque it applies (a continuous row: a sampled one keeps its model,
-    docs/method.md §7.10)."""
-    ident = identify.accumulate(old.ident, old.q, old.qd, tau, scn.dt)
+def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, trig, tau, flags: Flags, barrier):
+    """``(coef, ident)`` after the step from ``old`` (its orientations ``trig``, as the
+    dynamics computed them) to ``new`` under the applied torques ``tau``: the step added to the identification's window and, at a window's end, the
+    estimate updated (:mod:`~pmlum_jax.identify`) and used where ``identify`` is on and the
+    controller sees the true state and knows the torque it applies (a continuous row: a
+    sampled one keeps its model, docs/method.md §7.10). Only the window passes the per-step
+    conditional: carrying the rest through it would copy it at every step."""
+    win = C.when(
+        flags.identifying, lambda: identify.accumulate(old.ident.window, trig, old.qd, tau, scn.dt), old.ident.window
+    )
+    ident = old.ident._replace(window=win)
     usable, ident = C.when(
         flags.absorbing, lambda: identify.absorb(ident, new.q, new.qd, scn.dt, barrier), (jnp.zeros((), bool), ident)
     )
     on = usable & (scn.ctrl.identify > 0)
     if scn.hw is not None:
         on = on & (scn.hw.period == 0)
-    return new._replace(steer=new.steer._replace(coef=jnp.where(on, ident.estimate, st.coef)), ident=ident)
+    return jnp.where(on, ident.estimate, st.coef), ident
 
 
 def _controller_coef(scn: Scenario, st: C.SteerState, coef, flags: Flags):
@@ -529,7 +533,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
         h, d_sampled, Mp_sampled = _update(scn, c, st, plans[0], k, coef, flags, barrier)
         hold = (h.cmd, c.hw.tau_act, t, scn.hw.drawn)
     # the first RK4 stage is the state at the step start: it also gives the applied torque
-    qdd, tau_a, v, M_ctrl = _dynamics(t, (c.q, c.qd), plans[0], scn, st, c.d_hat, token, flags, coef, hold)
+    qdd, tau_a, v, M_ctrl, trig = _dynamics(t, (c.q, c.qd), plans[0], scn, st, c.d_hat, token, flags, coef, hold)
     tau = jnp.stack(tau_a + [jnp.zeros_like(tau_a[0])])
     q, qd = rk4_step(
         _vector_field, t, (c.q, c.qd), dt, scn, st, c.d_hat, token, flags, coef, hold, k1=(c.qd, qdd), inputs=plans
@@ -537,7 +541,8 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     new = finish((q, qd), tau_a, M_ctrl[-1])
     observing = flags.observing if scn.hw is None else flags.observing & flags.continuous
     new = new._replace(d_hat=C.when(observing, lambda: _observe(scn, st, c.d_hat, M_ctrl, c.qd[:m], v, new), c.d_hat))
-    new = C.when(flags.identifying, lambda: _identify(scn, st, c, new, tau, k, flags, barrier), new)
+    coef_id, ident = _identify(scn, st, c, new, trig, tau, flags, barrier)
+    new = new._replace(steer=new.steer._replace(coef=coef_id), ident=ident)
     if scn.hw is not None:  # a sampled row keeps what its update decided
         sampled = scn.hw.period > 0
         new = new._replace(
