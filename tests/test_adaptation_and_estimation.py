@@ -95,6 +95,80 @@ def test_the_robust_profile_holds_at_20_percent_model_error_where_it_did_not_bef
     assert before["status"].eq("converged").mean() < 0.90
 
 
+# --- online identification of the inertia coefficients (identify.py, §7.10) -----------------
+
+
+def _identified(arm_plant, seconds, dt=0.01):
+    """The identification run offline over a recorded run of AAP1 on the plant ``arm_plant``
+    (the controller's model is the preset; the robust profile without identification): the
+    estimate, the plant's and the model's coefficients and the usable flag of each window."""
+    from pmlum_jax import identify
+    from pmlum_jax.model import coefficient_terms, relative_trig
+
+    arm = pj.preset("AAP1")
+    options = {**robust_entries(("identify",)), "profile": "paper"}
+    scn = pj.make_scenario(arm, [0.7, 0.6, 0.8], Q_D, arm_plant=arm_plant, dt=dt, **options)
+    tr = pj.simulate(scn, seconds).trajectory
+    q, qd, tau = (jnp.asarray(tr[k]) for k in ("q", "qd", "tau"))
+    theta, ident = identify.init(coefficient_terms(arm), q[0], qd[0])
+    accumulate = jax.jit(lambda w, q, qd, tau: identify.accumulate(w, relative_trig(q), qd, tau, dt))
+    absorb = jax.jit(lambda ident, q, qd: identify.absorb(ident, q, qd, dt))
+    usable = []
+    for k in range(len(tr["t"]) - 1):
+        ident = ident._replace(window=accumulate(ident.window, q[k], qd[k], tau[k]))
+        if (k + 1) % identify.WINDOW == 0:
+            ok, ident = absorb(ident, q[k + 1], qd[k + 1])
+            usable.append(bool(ok))
+    truth = jnp.stack([c for i, row in enumerate(coefficient_terms(arm_plant)) for c in row[i:]])
+    return np.asarray(ident.estimate), np.asarray(truth), np.asarray(theta), usable
+
+
+def test_the_identification_recovers_the_plants_inertia_coefficients_from_a_30_percent_wrong_model():
+    """Checked against the plant's own coefficients (model.coefficient_terms of the plant the
+    run never told the controller), on a run whose controller does not identify (so the data
+    are those of a wrong model's PFL), the model 2.9 x off: after 10 s within 7 % at dt =
+    0.01 s, and the error is the O(dt) of the torque held at each step's start (within 1.5 %
+    at dt = 0.002 s); the passive row's ratios, from the torque-free equation, within 0.1 %."""
+    plant = pj.preset("AAP1")._replace(**{f: getattr(pj.preset("AAP1"), f) * 0.7 for f in ("m", "L", "l", "J")})
+    estimate, truth, model, usable = _identified(plant, 10.0)
+    assert np.max(np.abs(model / truth - 1)) > 1.5
+    np.testing.assert_allclose(estimate, truth, rtol=0.07)
+    fine = _identified(plant, 10.0, dt=0.002)[0]
+    np.testing.assert_allclose(fine, truth, rtol=0.015)
+    # the ratios the passive row needs (N and the settled state)
+    np.testing.assert_allclose(estimate[[2, 4]] / estimate[5], truth[[2, 4]] / truth[5], rtol=1e-3)
+    # the first windows leave it underdetermined: not used until it settles
+    assert not usable[0] and usable[-1]
+
+
+def test_a_sampled_row_keeps_its_model_and_with_identify_off_a_row_is_the_same_bits():
+    """Identification needs the true state and the applied torque: a sampled row (control_period
+    > 0) does not identify, so identify on or off gives it the same bits; an ideal row differs."""
+    arm = pj.preset("AAP1")
+    plant = arm._replace(m=arm.m * 0.8)
+
+    def run(**kw):
+        scn = pj.make_scenario(arm, [0.7, 0.6, 0.8], Q_D, arm_plant=plant, dt=0.01, profile="paper", **kw)
+        return pj.simulate(scn, 3.0).trajectory["q"]
+
+    sampled = dict(control_period=0.02, approach=True, settled=True)
+    np.testing.assert_array_equal(run(identify=True, **sampled), run(**sampled))
+    assert np.abs(run(identify=True) - run()).max() > 1e-6
+
+
+@pytest.mark.slow  # 2 x 100 rows of 200 s
+def test_with_identification_the_robust_profile_holds_at_30_percent_model_error():
+    """Target (a) at its hardest level, -0.3, on rows no tuning drew (seed 11): >= 95 % with
+    the robust profile; its model-error remedies off, < 60 %."""
+    from analysis.tuning import grid_definition
+    from pmlum_jax.sweep import run_sweep
+
+    now = run_sweep(grid_definition([-0.3], 100, 11), progress=False)
+    without = run_sweep(grid_definition([-0.3], 100, 11, {**robust_entries(("identify",))}), progress=False)
+    assert now["status"].eq("converged").mean() >= 0.95
+    assert without["status"].eq("converged").mean() < 0.60
+
+
 # --- the state observer and the delay prediction (estimator.py) ---------------------------
 
 
