@@ -200,7 +200,7 @@ SCALE_LEVELS = (1e-5, 3e-5, 1e-4)  # around where the robust profile breaks down
 NOISE_STOP = {"stop_q": 2e-5, "stop_v": 2e-5}  # the stop rule at twice the noise of 1e-5
 OBSERVER = {**NOISE_STOP, "observer_bw": 20.0}
 BEFORE = robust_entries(MODEL_ERROR_REMEDIES)
-MODEL_REMEDY = "adapt_approach, gain_max = 16, fit_period (in the robust profile)"
+MODEL_REMEDY = "identify, adapt_approach, gain_max = 16, fit_period (in the robust profile)"
 REMEDIES = (
     *((f"model_error_{f}", MODEL_REMEDY, BEFORE, None, None) for f in ("m", "L", "l", "J")),
     ("passive_coulomb", "planning with the PL's friction (pl_coulomb = the level)", None, {}, "pl_coulomb"),
