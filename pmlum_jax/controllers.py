@@ -239,14 +239,10 @@ def model_pvp(arm: Arm, cp: ControlParams, st: SteerState | None = None):
     return b2, jnp.where(cp.identify > 0, c[-2][-1] / c[-1][-1], pvp.N)
 
 
-def _model_N(arm: Arm, cp: ControlParams, st: SteerState):
-    return model_pvp(arm, cp, st)[1]
-
-
 def _gain_N(arm: Arm, cp: ControlParams, st: SteerState):
-    """:func:`_model_N` scaled by the learned gain: the velocity change of a cycle is
+    """N of :func:`model_pvp` scaled by the learned gain: the velocity change of a cycle is
     proportional to (A N)^2 (eq. 36)."""
-    return _model_N(arm, cp, st) * jnp.sqrt(st.gain)
+    return model_pvp(arm, cp, st)[1] * jnp.sqrt(st.gain)
 
 
 def _predicted_dv(N, A, T, q20):
@@ -395,7 +391,7 @@ def approach_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q2, v, dv, dt
     q_mid = q2 + v * T / 2  # the cycle's mid-angle
     sin2 = sincos(2 * q_mid)[0]
     s2 = jnp.maximum(jnp.abs(sin2), APPROACH_SIN_MIN)
-    N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, cp, st), _model_N(arm, cp, st))
+    N = jnp.where(cp.adapt_approach > 0, _gain_N(arm, cp, st), model_pvp(arm, cp, st)[1])
     # with passive-joint friction (§7.8) the cycle also makes up what the friction takes; a
     # change the cycle cannot give (the friction does more than asked) gets no amplitude
     a_f = friction_decel(cp, arm, st)

@@ -67,7 +67,6 @@ def init(coef, q, qd):
     n = len(coef)
     theta = jnp.stack([coef[i][j] for i, j in _pairs(n)])
     S = jnp.diag(NOISE / (PRIOR * theta))
-    zero = jnp.zeros_like(theta[0])
     return theta, Identification(theta, theta, S, S @ theta, _window(q, qd))
 
 

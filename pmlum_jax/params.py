@@ -232,7 +232,12 @@ CONTROL = (
 )
 BY_NAME = {p.name: p for p in CONTROL}
 SCALARS = tuple(p.name for p in CONTROL if p.kind != "gains")
-MODEL_ERROR_REMEDIES = ("adapt_approach", "gain_max", "fit_period", "identify")  # in the robust profile since §7.5-7.6, §7.10
+MODEL_ERROR_REMEDIES = (
+    "adapt_approach",
+    "gain_max",
+    "fit_period",
+    "identify",
+)  # in the robust profile since §7.5-7.6, §7.10
 
 
 def robust_entries(leave_out=()) -> dict:

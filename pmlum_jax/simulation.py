@@ -279,9 +279,7 @@ def _init(scn: Scenario) -> Carry:
     nan = jnp.full_like(scn.dt, jnp.nan)
     zero_i = jnp.zeros((), jnp.int32)
     coef, ident = identify.init(coefficient_terms(controller_arm(scn)), scn.q0, scn.qd0)
-    st = C.SteerState(
-        zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt), coef
-    )
+    st = C.SteerState(zero_i, nan, nan, nan, zero_i, zero_i, nan, nan, jnp.ones_like(scn.dt), coef)
     q20, v0, q2d = scn.q0[-1], scn.qd0[-1], scn.q_d[-1]
     steer = (scn.steer_start > 0) & C.s_b(q20, v0, q2d)
     # Rows that do not start steering get a start inside S_b (near q2d, moving towards it) in
@@ -408,11 +406,12 @@ def _observe(scn: Scenario, st: C.SteerState, d_hat, M_ctrl, qd_a0, v0, new: Car
 
 def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, trig, tau, flags: Flags, barrier):
     """``(coef, ident)`` after the step from ``old`` (its orientations ``trig``, as the
-    dynamics computed them) to ``new`` under the applied torques ``tau``: the step added to the identification's window and, at a window's end, the
-    estimate updated (:mod:`~pmlum_jax.identify`) and used where ``identify`` is on and the
-    controller sees the true state and knows the torque it applies (a continuous row: a
-    sampled one keeps its model, docs/method.md §7.10). Only the window passes the per-step
-    conditional: carrying the rest through it would copy it at every step."""
+    dynamics computed them) to ``new`` under the applied torques ``tau``: the step added to
+    the identification's window and, at a window's end, the estimate updated
+    (:mod:`~pmlum_jax.identify`) and used where ``identify`` is on and the controller sees
+    the true state and knows the torque it applies (a continuous row: a sampled one keeps
+    its model, docs/method.md §7.10). Only the window passes the per-step conditional:
+    carrying the rest through it would copy it at every step."""
     win = C.when(
         flags.identifying, lambda: identify.accumulate(old.ident.window, trig, old.qd, tau, scn.dt), old.ident.window
     )
