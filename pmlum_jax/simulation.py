@@ -412,14 +412,18 @@ def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, trig, tau
     the true state and knows the torque it applies (a continuous row: a sampled one keeps
     its model, docs/method.md §7.10). Only the window passes the per-step conditional:
     carrying the rest through it would copy it at every step."""
-    win = C.when(
-        flags.identifying, lambda: identify.accumulate(old.ident.window, trig, old.qd, tau, scn.dt), old.ident.window
-    )
+    cp = scn.ctrl
+
+    def accumulate():  # the passive joint's friction the controller assumes (pl_coulomb, §7.8) as its torque
+        friction = cp.pl_coulomb * jnp.tanh(old.qd[-1] / cp.pl_coulomb_v)
+        return identify.accumulate(old.ident.window, trig, old.qd, tau.at[-1].set(-friction), scn.dt)
+
+    win = C.when(flags.identifying, accumulate, old.ident.window)
     ident = old.ident._replace(window=win)
     usable, ident = C.when(
         flags.absorbing, lambda: identify.absorb(ident, new.q, new.qd, scn.dt, barrier), (jnp.zeros((), bool), ident)
     )
-    on = usable & (scn.ctrl.identify > 0)
+    on = usable & (cp.identify > 0)
     if scn.hw is not None:
         on = on & (scn.hw.period == 0)
     return jnp.where(on, ident.estimate, st.coef), ident

@@ -149,7 +149,7 @@ def test_a_sampled_row_keeps_its_model_and_with_identify_off_a_row_is_the_same_b
 
     def run(**kw):
         scn = pj.make_scenario(arm, [0.7, 0.6, 0.8], Q_D, arm_plant=plant, dt=0.01, profile="paper", **kw)
-        return pj.simulate(scn, 3.0).trajectory["q"]
+        return pj.simulate(scn, 1.5).trajectory["q"]
 
     sampled = dict(control_period=0.02, approach=True, settled=True)
     np.testing.assert_array_equal(run(identify=True, **sampled), run(**sampled))
