@@ -411,7 +411,10 @@ def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, trig, tau
     (:mod:`~pmlum_jax.identify`) and used where ``identify`` is on and the controller sees
     the true state and knows the torque it applies (a continuous row: a sampled one keeps
     its model, docs/method.md §7.10). Only the window passes the per-step conditional:
-    carrying the rest through it would copy it at every step."""
+    carrying the rest through it would copy it at every step. With the exact model
+    (``arm_ctrl`` None, a static choice) there is nothing to identify."""
+    if scn.arm_ctrl is None:
+        return st.coef, old.ident
     cp = scn.ctrl
 
     def accumulate():  # the passive joint's friction the controller assumes (pl_coulomb, §7.8) as its torque
