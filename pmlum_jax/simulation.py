@@ -412,9 +412,7 @@ def _identify(scn: Scenario, st: C.SteerState, old: Carry, new: Carry, trig, tau
     the true state and knows the torque it applies (a continuous row: a sampled one keeps
     its model, docs/method.md §7.10). Only the window passes the per-step conditional:
     carrying the rest through it would copy it at every step. With the exact model
-    (``arm_ctrl`` None, a static choice) there is nothing to identify."""
-    if scn.arm_ctrl is None:
-        return st.coef, old.ident
+    (``arm_ctrl`` None) there is nothing to identify: :func:`_run` switches it off."""
     cp = scn.ctrl
 
     def accumulate():  # the passive joint's friction the controller assumes (pl_coulomb, §7.8) as its torque
@@ -672,6 +670,8 @@ def metrics(scn: Scenario, c: Carry) -> dict:
 def _run(scn: Scenario, n_steps: int, record: bool, token):
     """:func:`rollout` of a batch (leading axis on every leaf): one ``lax.scan`` of :func:`_step`."""
     coef = jax.vmap(_coefficients)(scn)  # once per row, outside the loop
+    if scn.arm_ctrl is None:  # the exact model: nothing to identify (§7.10), the model's N and b2 as they are
+        scn = scn._replace(ctrl=scn.ctrl._replace(identify=jnp.zeros_like(scn.ctrl.identify)))
     if scn.hw is not None:  # the pulses too
         scn = scn._replace(hw=jax.vmap(partial(loop.prepare, n=scn.q0.shape[-1]))(scn.hw))
     c, traj = jax.lax.scan(partial(_step, scn, coef, record, token), jax.vmap(_init)(scn), jnp.arange(n_steps))
