@@ -234,9 +234,9 @@ def model_pvp(arm: Arm, cp: ControlParams, st: SteerState | None = None):
     pvp = pvp_params(arm)
     if st is None:
         return pvp.b2, pvp.N
-    c = identify.coefficients(st.coef, arm.m.shape[0])
-    b2 = jnp.where(cp.identify > 0, c[-1][-1], pvp.b2)
-    return b2, jnp.where(cp.identify > 0, c[-2][-1] / c[-1][-1], pvp.N)
+    n = arm.m.shape[0]
+    c_mm, c_lm = st.coef[identify.index(n, n - 1, n - 1)], st.coef[identify.index(n, n - 2, n - 1)]
+    return jnp.where(cp.identify > 0, c_mm, pvp.b2), jnp.where(cp.identify > 0, c_lm / c_mm, pvp.N)
 
 
 def _gain_N(arm: Arm, cp: ControlParams, st: SteerState):

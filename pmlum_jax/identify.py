@@ -35,24 +35,32 @@ BOX = 3.0  # ... and every coefficient lies within a factor BOX of the model's
 
 
 class Window(NamedTuple):
-    """The current window: its start state and its running integrals of the velocity terms
-    (one per pair i < j) and of the generalised forces (one per link)."""
+    """The current window's running integrals of the velocity terms (one per pair i < j) and
+    of the generalised forces (one per link)."""
 
-    q0: jnp.ndarray
-    qd0: jnp.ndarray
     sin_int: jnp.ndarray
     force_int: jnp.ndarray
 
 
+class Start(NamedTuple):
+    """What the window's equations take from its start state: ``cos(theta_i - theta_j) w_j``
+    (n x n) and the velocity terms (one per pair i < j), from the previous window's end."""
+
+    moment: jnp.ndarray
+    velocity: jnp.ndarray
+
+
 class Identification(NamedTuple):
     """The model's coefficients, the latest estimate and its square-root information pair
-    ``S estimate = z`` (in units of the equations' noise, :data:`NOISE`), and the current
-    :class:`Window` (apart: it changes at every step, the rest once per window)."""
+    ``S estimate = z`` (in units of the equations' noise, :data:`NOISE`), the current
+    window's :class:`Start` and its :class:`Window` (apart: it changes at every step, the
+    rest once per window)."""
 
     model: jnp.ndarray
     estimate: jnp.ndarray
     S: jnp.ndarray
     z: jnp.ndarray
+    start: Start
     window: Window
 
 
@@ -67,34 +75,40 @@ def init(coef, q, qd):
     n = len(coef)
     theta = jnp.stack([coef[i][j] for i, j in _pairs(n)])
     S = jnp.diag(NOISE / (PRIOR * theta))
-    return theta, Identification(theta, theta, S, S @ theta, _window(q, qd))
+    return theta, Identification(theta, theta, S, S @ theta, _start(q, qd), _window(q))
 
 
-def _window(q, qd):
-    n = q.shape[0]
-    return Window(q, qd, jnp.zeros((len(_pairs(n, True)),), q.dtype), jnp.zeros_like(q))
+def _window(q):
+    return Window(jnp.zeros((len(_pairs(q.shape[0], True)),), q.dtype), jnp.zeros_like(q))
+
+
+def index(n, i, j):
+    """Where ``c_ij`` lies in an estimate (the layout of :func:`init`)."""
+    i, j = min(i, j), max(i, j)
+    return i * n - i * (i - 1) // 2 + j - i
 
 
 def coefficients(theta, n):
-    """The nested lists ``c[i][j]`` of an estimate ``theta`` (the layout of :func:`init`)."""
-    at = {p: theta[k] for k, p in enumerate(_pairs(n))}
-    return [[at[(min(i, j), max(i, j))] for j in range(n)] for i in range(n)]
+    """The nested lists ``c[i][j]`` of an estimate ``theta``."""
+    return [[theta[index(n, i, j)] for j in range(n)] for i in range(n)]
 
 
-def _trig(q, qd, trig=None):
-    """``cos(theta_i - theta_j)``, ``sin(theta_j - theta_i)`` (lists of lists) and ``w``;
-    ``trig``: :func:`~pmlum_jax.model.relative_trig` of ``q`` when already computed."""
+def _velocity_terms(trig, w):
+    """``sin(theta_j - theta_i) w_i w_j`` for each pair i < j (an array), from the orientations
+    ``trig`` (:func:`~pmlum_jax.model.relative_trig`) and the absolute velocities ``w``."""
+    sp, cp = trig
+    return jnp.stack([(sp[j] * cp[i] - cp[j] * sp[i]) * w[i] * w[j] for i, j in _pairs(len(w), True)])
+
+
+def _start(q, qd):
+    """The :class:`Start` of a window at ``(q, qd)``; ``cos`` is evaluated for the pairs
+    i <= j only (it is symmetric)."""
     n = qd.shape[0]
-    sp, cp = relative_trig(q) if trig is None else trig
-    cos = [[cp[i] * cp[j] + sp[i] * sp[j] for j in range(n)] for i in range(n)]
-    sin = [[sp[j] * cp[i] - cp[j] * sp[i] for j in range(n)] for i in range(n)]
-    return cos, sin, _prefix_sums([qd[i] for i in range(n)])
-
-
-def _velocity_terms(q, qd, trig=None):
-    """``sin(theta_j - theta_i) w_i w_j`` for each pair i < j (an array)."""
-    _, sin, w = _trig(q, qd, trig)
-    return jnp.stack([sin[i][j] * w[i] * w[j] for i, j in _pairs(qd.shape[0], True)])
+    sp, cp = trig = relative_trig(q)
+    w = _prefix_sums([qd[i] for i in range(n)])
+    cos = {(i, j): cp[i] * cp[j] + sp[i] * sp[j] for i, j in _pairs(n)}
+    moment = [[cos[(min(i, j), max(i, j))] * w[j] for j in range(n)] for i in range(n)]
+    return Start(jnp.stack([jnp.stack(row) for row in moment]), _velocity_terms(trig, w))
 
 
 def accumulate(win: Window, trig, qd, tau, h) -> Window:
@@ -104,7 +118,9 @@ def accumulate(win: Window, trig, qd, tau, h) -> Window:
     :func:`absorb` turns the velocity terms' sum into the trapezoid rule)."""
     n = qd.shape[0]
     force = jnp.stack([tau[i] - (tau[i + 1] if i + 1 < n else 0.0) for i in range(n)])
-    return win._replace(sin_int=win.sin_int + h * _velocity_terms(None, qd, trig), force_int=win.force_int + h * force)
+    return Window(
+        win.sin_int + h * _velocity_terms(trig, _prefix_sums([qd[i] for i in range(n)])), win.force_int + h * force
+    )
 
 
 def absorb(ident: Identification, q, qd, h, barrier=None):
@@ -118,11 +134,10 @@ def absorb(ident: Identification, q, qd, h, barrier=None):
     pass through (the batched step's fusion barrier: XLA would recompute the whole chain of
     rotations in every output; the result is the same)."""
     barrier = barrier or (lambda x: x)
-    n, win = q.shape[0], ident.window
-    cos0, _, w0 = _trig(win.q0, win.qd0)
-    cos1, _, w1 = _trig(q, qd)
+    n, win, start = q.shape[0], ident.window, ident.start
+    end = _start(q, qd)
     # the trapezoid rule from the rectangle sums: + h/2 (last - first)
-    sin_int = win.sin_int + h / 2 * (_velocity_terms(q, qd) - _velocity_terms(win.q0, win.qd0))
+    sin_int = win.sin_int + h / 2 * (end.velocity - start.velocity)
     pair = {p: k for k, p in enumerate(_pairs(n, True))}
     k = ident.S.shape[0]
     S, z = [[ident.S[i, j] for j in range(k)] for i in range(k)], [ident.z[i] for i in range(k)]
@@ -133,7 +148,7 @@ def absorb(ident: Identification, q, qd, h, barrier=None):
                 phi.append(jnp.zeros_like(h))
                 continue
             j = b if a == i else a
-            moved = cos1[i][j] * w1[j] - cos0[i][j] * w0[j]
+            moved = end.moment[i, j] - start.moment[i, j]
             # sin(theta_j - theta_i) w_i w_j, integrated: +the pair's integral for i < j, - for i > j
             phi.append(moved if i == j else moved - (1 if i < j else -1) * sin_int[pair[(min(i, j), max(i, j))]])
         wt = (PASSIVE_WEIGHT if i == n - 1 else 1.0) / NOISE
@@ -150,4 +165,4 @@ def absorb(ident: Identification, q, qd, h, barrier=None):
     S, theta = jnp.stack([jnp.stack(row) for row in S]), jnp.stack(theta)
     settled = jnp.all(jnp.abs(theta - ident.estimate) <= SETTLED * jnp.abs(theta))
     plausible = jnp.all((theta >= ident.model / BOX) & (theta <= ident.model * BOX))
-    return settled & plausible, ident._replace(estimate=theta, S=S, z=jnp.stack(z), window=_window(q, qd))
+    return settled & plausible, Identification(ident.model, theta, S, jnp.stack(z), end, _window(q))

@@ -221,6 +221,14 @@ def _coefficients(scn: Scenario):
     return coefficient_terms(scn.arm), None if scn.arm_ctrl is None else coefficient_terms(scn.arm_ctrl)
 
 
+def _model_coef(scn: Scenario, coef):
+    """The controller's coefficients in ``coef`` (:func:`_coefficients`): the plant's with
+    the exact model, else the model's (computed here if not hoisted)."""
+    if scn.arm_ctrl is None:
+        return coef[0]
+    return coefficient_terms(scn.arm_ctrl) if coef[1] is None else coef[1]
+
+
 def _vector_field(t, x, *args):
     return x[1], _dynamics(t, x, *args, full=False)[0]
 
@@ -435,7 +443,7 @@ def _controller_coef(scn: Scenario, st: C.SteerState, coef, flags: Flags):
     ``st`` where ``identify`` is on (§7.10); unchanged with the exact model."""
     if scn.arm_ctrl is None:
         return coef
-    model = coefficient_terms(scn.arm_ctrl) if coef[1] is None else coef[1]
+    model = _model_coef(scn, coef)
     n = len(model)
 
     def identified():
@@ -572,8 +580,7 @@ def _update(scn: Scenario, c: Carry, st: C.SteerState, plan, k, coef, flags: Fla
     now = loop.tick(hw, k) & (hw.period > 0)
 
     def update():
-        coef_c = coef[0] if scn.arm_ctrl is None else coef[1]
-        _, M, H = _terms(controller_arm(scn), h.view_q, h.view_qd, coef_c, barrier)
+        _, M, H = _terms(controller_arm(scn), h.view_q, h.view_qd, _model_coef(scn, coef), barrier)
         v = C.active_accel(cp, st, h.view_q, h.view_qd, scn.q_d, plan)
         period = jnp.maximum(hw.period, 1) * scn.dt
         S = C.schur_active(M)
