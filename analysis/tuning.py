@@ -459,8 +459,9 @@ GRID_HISTORY = (  # how the risk-aware file was found: the runs before it (measu
     "scores at most 7); validation 0.86 at the start, 1.01-1.06 after. (3) `--objective cvar:0.5 --w-tau 0`, "
     "the file shipped as `mc_aap1_robust_risk.toml`: 100 iterations, the best validation check at iteration 60. "
     "These runs tuned the robust profile before the remedies of docs/method.md §7.5-7.6 (the gain learned from "
-    'approach cycles, its wider bound, the fitted period) joined it; the file names `profile = "robust"`, so '
-    "the grid above runs it with them, and it was not tuned again."
+    "approach cycles, its wider bound, the fitted period) and §7.10 (the identification of the inertia) joined "
+    'it; the file names `profile = "robust"`, so the grid above runs it with them, and it was not tuned again '
+    "(the mean-tuned file was, under today's profile)."
 )
 
 
@@ -923,11 +924,11 @@ def _page(a, s, res, tab, sens, ptab, paper_traces, machine, t_mc, t_sens, t_pap
         ""
         if a.quick
         else "Read from the panels of this run (32 rows per cell): eta1 and eta2 work only together, along a "
-        "narrow diagonal (eta2 about eta1 to eta1 + 0.1); a step of 0.2 off it loses most rows, which is the ridge "
-        "the issue's probe fell off (eta1 0.5 with eta2 0.8: 0 %). With eta1 at the ES result, eta2 >= 0.7 fails "
-        "whatever approach_v; approach_v below about 0.03 rad/s loses rows at any A_max, and above about 0.1 rad/s "
-        "with a small A_max. e1, e2 do not matter over their whole interval, and the gains only where D is small "
-        "and P large.",
+        "narrow diagonal (eta2 within about 0.15 of eta1); a step of 0.2 off it loses most rows, which is the ridge "
+        "the issue's probe fell off (eta1 0.5 with eta2 0.8: 0 %). With eta1 at the ES result, eta2 >= 0.85 fails "
+        "whatever approach_v, and eta2 about 0.75 holds only near approach_v = 0.04 rad/s; approach_v below about "
+        "0.03 rad/s loses rows at any A_max, and above about 0.1 rad/s with a small A_max. e1, e2 do not matter "
+        "over their whole interval, and the gains only at two corners: D small with P large, D large with P small.",
         "",
         "## The paper's 12 cases",
         "",
