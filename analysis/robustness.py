@@ -33,6 +33,12 @@ PROFILES = {  # name -> [base] entries
     "robust": {"profile": "robust"},
     "tuned": {**read_params(DOCS / "tuning" / "mc_aap1_robust_risk.toml")},  # the risk-aware file
 }
+# The laboratory arm also runs the robust profile with these entries (label -> [base] entries):
+# its two causes of failure, one remedied at a time (docs/method.md §7.9).
+HARDWARE_VARIANTS = {
+    "robust, P = 25, D = 10": {"profile": "robust", "P": 25.0, "D": 10.0},
+    "robust, P = 25, D = 10, pl_coulomb = 1e-3": {"profile": "robust", "P": 25.0, "D": 10.0, "pl_coulomb": 1e-3},
+}
 THRESHOLDS = (0.9, 0.5)
 HOLD = 20.0  # s: a success is converged and held at least this long before the horizon
 DP = "double_pendulum (dfki-ric-underactuated-lab/double_pendulum)"
@@ -328,10 +334,11 @@ def figure(c: Criterion, tables: dict, path):
     return save(fig, path)
 
 
-def hardware_definition(profile: str, quick: bool) -> dict:
+def hardware_definition(name: str, entries: dict, quick: bool) -> dict:
+    """The laboratory arm's sweep with the ``[base]`` ``entries`` (its checkpoint: ``hardware_<name>``)."""
     d = read_toml(SWEEPS / "mc_aap1_hardware.toml")
-    d["base"] = dict(d["base"], **PROFILES[profile])
-    d["name"] = f"hardware_{profile}"
+    d["base"] = dict(d["base"], **entries)
+    d["name"] = f"hardware_{name}"
     if quick:
         d["run"] = dict(d["run"], samples=1, t_final=5.0)
     return d
@@ -354,8 +361,8 @@ def main(argv=None) -> dict:
     d = scale_definition(a.quick)
     scale = run_sweep(d, out=None if work is None else work / d["name"], progress=not a.quick)
     hardware = {}
-    for p in PROFILES:
-        d = hardware_definition(p, a.quick)
+    for i, (p, entries) in enumerate({**PROFILES, **HARDWARE_VARIANTS}.items()):
+        d = hardware_definition(p if p in PROFILES else f"variant{i - len(PROFILES)}", entries, a.quick)
         hardware[p] = run_sweep(d, out=None if work is None else work / d["name"], progress=not a.quick)
     long = pd.concat([t.assign(criterion=k, profile=p) for (k, p), t in tables.items()], ignore_index=True)
     long.to_csv(figs / "success_by_level.csv", index=False)
@@ -555,17 +562,28 @@ def hardware_section(hardware: dict) -> list[str]:
     for p, df in hardware.items():
         k, n = int(success(df, raw["run"]["t_final"]).sum()), len(df)
         lo, hi = wilson_interval(k, n)
-        counts = df["status"].value_counts()
+        counts, t1 = df["status"].value_counts(), df["t1"].to_numpy(float)
         rows.append(
             {
                 "profile": p,
                 "rows": n,
                 "converged and held": f"{100 * k / n:.1f} % [{100 * lo:.0f}-{100 * hi:.0f}]",
                 **{s: int(counts.get(s, 0)) for s in ("not_switched", "steering_failed", "timeout", "diverged")},
-                "S_a reached (t1 finite)": int(np.isfinite(df["t1"].to_numpy(float)).sum()),
+                "S_a reached (t1 finite)": int(np.isfinite(t1).sum()),
+                "S_a first, median [s]": fmt(np.median(t1[np.isfinite(t1)]) if np.isfinite(t1).any() else None),
             }
         )
-    lines += [md(pd.DataFrame(rows)), ""]
+    lines += [
+        md(pd.DataFrame(rows)),
+        "",
+        "The rows after the three profiles are the robust profile with "
+        + "; then ".join(
+            ", ".join(f"`{k} = {_toml(v)}`" for k, v in e.items() if k != "profile") for e in HARDWARE_VARIANTS.values()
+        )
+        + ": stiffer stage-1 gains against the hunting of the active joints' Coulomb friction and the "
+        "observer, then also the PL's friction planned (docs/method.md §7.8-7.9).",
+        "",
+    ]
     return lines
 
 

@@ -266,7 +266,9 @@ def test_every_robustness_criterion_is_a_valid_sweep():
     for c in robustness.CRITERIA:  # the profiles differ in [base] controller options only
         assert len(load_definition(robustness.definition(c, "tuned", quick=False)).rows) == 200 * len(c.levels)
     assert len(load_definition(robustness.scale_definition(quick=False)).rows) == 200 * 9
-    assert len(load_definition(robustness.hardware_definition("robust", quick=False)).rows) == 200
+    for name, entries in {**robustness.PROFILES, **robustness.HARDWARE_VARIANTS}.items():
+        d = load_definition(robustness.hardware_definition(name, entries, quick=False))
+        assert len(d.rows) == 200 and all(d.base[k] == v for k, v in entries.items() if k != "profile")
 
 
 def test_every_remedy_of_the_robustness_page_is_a_valid_sweep():
