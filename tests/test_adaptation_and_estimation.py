@@ -123,6 +123,30 @@ def _identified(arm_plant, seconds, dt=0.01):
     return np.asarray(ident.estimate), np.asarray(truth), np.asarray(theta), usable
 
 
+def test_an_estimate_equal_to_the_model_gives_the_models_pvp_and_mass_matrix():
+    """The estimate's layout read back two ways against references that never see it: the
+    PVP's ``b2`` and ``N`` that :func:`controllers.model_pvp` reads by index against
+    :func:`model.pvp_params` of the arm (eq. 10), and the mass matrix from
+    :func:`identify.coefficients` against :func:`model.mass_matrix`, for 2 to 4 links."""
+    from pmlum_jax import controllers as C
+    from pmlum_jax import identify
+    from pmlum_jax.model import coefficient_terms, mass_bias_terms, mass_matrix, pvp_params
+
+    for name, q in (("AAP1", [0.3, -0.7, 1.1]), ("AAAP1", [0.3, -0.7, 1.1, 0.4])):
+        arm, q = pj.preset(name), jnp.asarray(q)
+        theta, _ = identify.init(coefficient_terms(arm), q, jnp.zeros_like(q))
+        cp = pj.make_scenario(arm, np.asarray(q), np.asarray(q), identify=True).ctrl
+        st = C.SteerState(*([jnp.zeros(())] * 9), coef=theta)
+        np.testing.assert_allclose(C.model_pvp(arm, cp, st), (pvp_params(arm).b2, pvp_params(arm).N), rtol=1e-12)
+        n = q.shape[0]
+        M, _ = mass_bias_terms(arm, q, jnp.zeros_like(q), coef=identify.coefficients(theta, n))
+        np.testing.assert_allclose(jnp.stack([jnp.stack(r) for r in M]), mass_matrix(arm, q), rtol=1e-12)
+    two = pj.Arm(*(jnp.asarray(v[-2:]) for v in pj.preset("AAP1")))
+    theta, _ = identify.init(coefficient_terms(two), jnp.zeros(2), jnp.zeros(2))
+    assert [identify.index(2, i, j) for i, j in ((0, 0), (0, 1), (1, 0), (1, 1))] == [0, 1, 1, 2]
+    np.testing.assert_allclose(identify.coefficients(theta, 2), coefficient_terms(two), rtol=0)
+
+
 def test_the_identification_recovers_the_plants_inertia_coefficients_from_a_30_percent_wrong_model():
     """Checked against the plant's own coefficients (model.coefficient_terms of the plant the
     run never told the controller), on a run whose controller does not identify (so the data
