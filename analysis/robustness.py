@@ -35,9 +35,11 @@ PROFILES = {  # name -> [base] entries
 }
 # The laboratory arm also runs the robust profile with these entries (label -> [base] entries):
 # its two causes of failure, one remedied at a time (docs/method.md §7.9).
+HARDWARE_FILE = DOCS / "tuning" / "mc_aap1_hardware.toml"  # its parameter file (set by hand, §7.9)
 HARDWARE_VARIANTS = {
     "robust, P = 25, D = 10": {"profile": "robust", "P": 25.0, "D": 10.0},
-    "robust, P = 25, D = 10, pl_coulomb = 1e-3": {"profile": "robust", "P": 25.0, "D": 10.0, "pl_coulomb": 1e-3},
+    "docs/tuning/mc_aap1_hardware.toml": read_params(HARDWARE_FILE),
+    "that file, saw = false": {**read_params(HARDWARE_FILE), **robust_entries(("saw",))},
 }
 THRESHOLDS = (0.9, 0.5)
 HOLD = 20.0  # s: a success is converged and held at least this long before the horizon
@@ -203,19 +205,33 @@ SCALE_LEVELS = (1e-5, 3e-5, 1e-4)  # around where the robust profile breaks down
 # the controller option that takes the criterion's level row by row, if any), None: the robust
 # profile as it is. The model-error remedies are in the robust profile; without
 # them is the robust profile of before (its other values spelled out, on the paper profile).
+SAW_OFF = robust_entries(("saw",))  # the robust profile without the sawtooth moves of §7.11
 NOISE_STOP = {"stop_q": 2e-5, "stop_v": 2e-5}  # the stop rule at twice the noise of 1e-5
 OBSERVER = {**NOISE_STOP, "observer_bw": 20.0}
 BEFORE = robust_entries(MODEL_ERROR_REMEDIES)
 MODEL_REMEDY = "identify, adapt_approach, gain_max = 16, fit_period (in the robust profile)"
 REMEDIES = (
     *((f"model_error_{f}", MODEL_REMEDY, BEFORE, None, None) for f in ("m", "L", "l", "J")),
-    ("passive_coulomb", "planning with the PL's friction (pl_coulomb = the level)", None, {}, "pl_coulomb"),
+    (
+        "passive_coulomb",
+        "planning with the PL's friction (pl_coulomb = the level), sawtooth moves",
+        None,
+        {},
+        "pl_coulomb",
+    ),
     ("angle_noise", "stop rule at the noise (stop_q = stop_v = 2e-5)", None, NOISE_STOP, None),
     ("velocity_noise", "stop rule at the noise", None, NOISE_STOP, None),
     ("velocity_noise", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER, None),
     ("quantization", "state observer (observer_bw = 20) and stop rule at the noise", None, OBSERVER, None),
     ("delay", "prediction over the delay (predict_delay)", None, {"predict_delay": True}, None),
     ("delay", "prediction over the delay and stop rule at 2e-5", None, {**NOISE_STOP, "predict_delay": True}, None),
+    (
+        "passive_coulomb",
+        "planning with the PL's friction, no sawtooth moves (saw = false)",
+        None,
+        SAW_OFF,
+        "pl_coulomb",
+    ),
 )
 COST_ROWS, COST_STEPS, COST_REPEATS = 512, 1000, 5
 REMEDY_MARK = ("<!-- remedies: python -m analysis.robustness -->", "<!-- /remedies -->")
@@ -576,12 +592,12 @@ def hardware_section(hardware: dict) -> list[str]:
     lines += [
         md(pd.DataFrame(rows)),
         "",
-        "The rows after the three profiles are the robust profile with "
-        + "; then ".join(
-            ", ".join(f"`{k} = {_toml(v)}`" for k, v in e.items() if k != "profile") for e in HARDWARE_VARIANTS.values()
-        )
-        + ": stiffer stage-1 gains against the hunting of the active joints' Coulomb friction and the "
-        "observer, then also the PL's friction planned (docs/method.md §7.8-7.9).",
+        "The rows after the three profiles: the robust profile with stiffer stage-1 gains (`P = 25`, `D = 10`), "
+        "against the hunting of the active joints' Coulomb friction and the observer; the parameter file "
+        "`docs/tuning/mc_aap1_hardware.toml` (for `--params`: "
+        + ", ".join(f"`{k} = {_toml(v)}`" for k, v in read_params(HARDWARE_FILE).items() if k != "profile")
+        + "), whose planned PL friction lets the sawtooth moves of docs/method.md §7.11 position the PL; "
+        "the same without them (`saw = false`).",
         "",
     ]
     return lines

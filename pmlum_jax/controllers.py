@@ -18,15 +18,16 @@ from .model import Arm, mass_bias_terms, pvp_params
 from .params import ControlParams
 from .trig import from_parts, sincos, sincos_parts
 
-STAGE1, STEER, DONE, APPROACH = 0, 1, 2, 3
+STAGE1, STEER, DONE, APPROACH, TOOTH = 0, 1, 2, 3, 4
 APPROACH_SIN_MIN = 0.25  # floor on |sin 2q| in the approach amplitude (docs/method.md §7.2)
 APPROACH_FAST = 2.0  # a PL faster than this many approach_v is braked before a switch (§7.2)
+SAW_SLOW = 10.0  # a sawtooth's slow phase lasts at least this many creep times of the PL (§7.11)
 
 
 class SteerState(NamedTuple):
     """Discrete controller state held in the scan carry between steps."""
 
-    mode: jnp.ndarray  # STAGE1, STEER, DONE or APPROACH
+    mode: jnp.ndarray  # STAGE1, STEER, DONE, APPROACH or TOOTH (a sawtooth move, §7.11)
     t_c: jnp.ndarray  # start time of the current cycle (steering or approach)
     T: jnp.ndarray  # its period (eq. 41, or approach_T)
     A: jnp.ndarray  # its amplitude (eq. 43, or the approach amplitude of §7.2)
@@ -191,10 +192,33 @@ def steering_input(A, T, s, s_piece=None, barrier=None):
     return out if isinstance(s, tuple) else out[0]
 
 
-def cycle_input(st: SteerState, times: tuple, t_piece, barrier=None):
+def tooth_input(A, T, Tf, s, s_piece):
+    """Acceleration, velocity and offset of link m at the times ``s`` (a tuple) into a sawtooth
+    move (§7.11): out by ``A`` over ``T - Tf`` and back over ``Tf``, each a half cosine, zero
+    outside ``[0, T)``; ``s_piece`` selects the phase (as in :func:`steering_input`)."""
+    slow = s_piece < T - Tf
+    on = (s_piece >= 0) & (s_piece < T)
+    d = jnp.where(slow, T - Tf, Tf)  # the phase's duration
+    k = jnp.pi / d
+    out = []
+    for x in s:
+        sn, cs = sincos(k * jnp.where(slow, x, x - (T - Tf)))
+        sign = jnp.where(slow, 1.0, -1.0)
+        acc, vel, pos = sign * A * k * k / 2 * cs, sign * A * k / 2 * sn, A * (1 - sign * cs) / 2
+        out.append(tuple(jnp.where(on, y, 0.0) for y in (acc, vel, pos)))
+    return tuple(out)
+
+
+def cycle_input(st: SteerState, times: tuple, t_piece, barrier=None, Tf=None):
     """``(u, int u, int int u)`` of :func:`steering_input` for the current cycle of ``st`` at
-    each of ``times`` (a tuple of triples; ``t_piece``: the time that selects the half-cycle)."""
-    return steering_input(st.A, st.T, tuple(t - st.t_c for t in times), t_piece - st.t_c, barrier)
+    each of ``times`` (a tuple of triples; ``t_piece``: the time that selects the half-cycle);
+    with ``Tf`` (``saw_Tf``), those of :func:`tooth_input` where ``st`` is in a sawtooth move."""
+    s, s_piece = tuple(t - st.t_c for t in times), t_piece - st.t_c
+    steer = steering_input(st.A, st.T, s, s_piece, barrier)
+    if Tf is None:
+        return steer
+    tooth = tooth_input(st.A, st.T, Tf, s, s_piece)
+    return tuple(tuple(jnp.where(st.mode == TOOTH, a, b) for a, b in zip(ta, sa)) for ta, sa in zip(tooth, steer))
 
 
 def active_accel(cp: ControlParams, st: SteerState, q, qd, q_d, plan=None, steering=True):
@@ -202,8 +226,9 @@ def active_accel(cp: ControlParams, st: SteerState, q, qd, q_d, plan=None, steer
 
     STAGE1 and DONE: eq. 16 on all active links. STEER and APPROACH: links 0..m-2 held by
     eq. 16, link m-1 follows ``u(t)`` (eq. 33), plus PD feedback around its planned path
-    when ``link_m_feedback``. ``plan``: :func:`cycle_input` at this time (it depends on the
-    time only, so an integrator computes it once per stage time); None: eq. 16 only.
+    when ``link_m_feedback``; TOOTH: the sawtooth move's path (§7.11), with that feedback.
+    ``plan``: :func:`cycle_input` at this time (it depends on the time only, so an
+    integrator computes it once per stage time); None: eq. 16 only.
     ``steering`` False promises that no trajectory of the batch is in a cycle (a
     batch-level flag; the result is the same).
     """
@@ -212,8 +237,10 @@ def active_accel(cp: ControlParams, st: SteerState, q, qd, q_d, plan=None, steer
 
     def follow():
         u, u1, u2 = plan
-        fb = cp.link_m_feedback * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
-        return jnp.where((st.mode == STEER) | (st.mode == APPROACH), u + fb, v[m - 1])
+        tooth = st.mode == TOOTH
+        gain = jnp.where(tooth, 1.0, cp.link_m_feedback)
+        fb = gain * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
+        return jnp.where((st.mode == STEER) | (st.mode == APPROACH) | tooth, u + fb, v[m - 1])
 
     last = when(False if plan is None else steering, follow, v[m - 1])
     return [v[j] for j in range(m - 1)] + [last]
@@ -270,6 +297,12 @@ def start_cycle(arm: Arm, cp: ControlParams, st: SteerState, t, q20, v0, q2d, dt
     A_f = jnp.minimum(8 * jnp.pi / (N * T) * jnp.sqrt(jnp.maximum(share / (T * sincos(2 * q20)[0]), 0.0)), cp.A_max)
     A = jnp.where(a_f > 0, A_f, A)
     return _cycle(st, STEER, t, T, A, v0, _predicted_dv(N, A, T, q20), n_cycles=st.n_cycles + 1)
+
+
+def saw_slow(cp: ControlParams, a_f):
+    """The slow phase of a sawtooth move: ``saw_Ts``, or :data:`SAW_SLOW` times the PL's creep
+    time ``v_s / a_f`` of its friction's viscous range if that is longer (§7.11)."""
+    return jnp.maximum(cp.saw_Ts, SAW_SLOW * cp.pl_coulomb_v / jnp.where(a_f > 0, a_f, 1.0))
 
 
 def _cycle(st: SteerState, mode, t, T, A, v0, dv_pred, **count) -> SteerState:
@@ -431,6 +464,8 @@ class ModeEvents(NamedTuple):
     approach: jnp.ndarray  # start an approach cycle
     done: jnp.ndarray  # -> DONE
     to_stage1: jnp.ndarray  # -> STAGE1
+    tooth: jnp.ndarray  # start a sawtooth move (§7.11)
+    move: jnp.ndarray  # its offset of link m
 
 
 def mode_events(
@@ -449,6 +484,10 @@ def mode_events(
     q2d is steered again (a cycle if S_b holds, else STAGE1). With ``pl_coulomb`` (§7.8) the
     switch also asks that the PL's coasting reach gets it to q2d, and "at rest" and "drifted"
     judge the point where the friction will stop it (within ``tol_q / 4``, beyond ``tol_q / 2``).
+    With ``saw`` as well (§7.11), a PL whose point of rest lies within ``saw_reach`` of q2d is
+    neither switched nor approached: in STAGE1 with S_a and the PL slower than ``saw_v`` it is
+    DONE if at rest, else link m makes a sawtooth move (TOOTH, which ends in STAGE1); a PL that
+    drifts off in DONE within that reach goes back to STAGE1.
 
     ``approaching`` False: :func:`approach_push` is not evaluated, ``approach`` is False and
     ``dv`` 0; the caller decides the approach cycles of the trajectories that ``ask`` for
@@ -459,7 +498,7 @@ def mode_events(
     q2d = q_d[-1]
     q2, v = settled_pl(cp, q, qd, q_d, Mp)
     e = wrap(q2 - q2d)
-    cycle_end = ((st.mode == STEER) | (st.mode == APPROACH)) & (t - st.t_c >= st.T - 1e-6 * dt)
+    cycle_end = ((st.mode == STEER) | (st.mode == APPROACH) | (st.mode == TOOTH)) & (t - st.t_c >= st.T - 1e-6 * dt)
     sa = s_a(cp, q, qd, q_d)
     if barrier is not None:
         q2, v, e, cycle_end, sa = barrier((q2, v, e, cycle_end, sa))
@@ -469,19 +508,23 @@ def mode_events(
     reach = coast_reach(cp, a_f, v)  # inf without friction
     too_fast = jnp.abs(v) > APPROACH_FAST * speed_for(a_f, jnp.abs(e), cp.approach_v)
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | too_fast | (reach < jnp.abs(e))
-    switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit)
+    # a PL that comes to rest near q2d is positioned by sawtooth moves (§7.11) instead
+    rest = jnp.abs(e + jnp.sign(v) * jnp.where(a_f > 0, reach, 0.0))  # where the friction stops it
+    near = (cp.saw > 0) & (a_f > 0) & (rest <= cp.saw_reach)
+    switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit) & ~near
     if barrier is not None:
         sb, switch = barrier((sb, switch))
-    ask = (st.mode == STAGE1) & sa & ~switch & approach_on
+    ask = (st.mode == STAGE1) & sa & ~switch & approach_on & ~near
     push, dv = when(
         approaching, lambda: approach_push(cp, q2, v, q2d, sb, a_f), (jnp.zeros((), bool), jnp.zeros_like(v))
     )
     steer_end = cycle_end & (st.mode == STEER)
     # with friction the PL is judged by where it will come to rest (§7.8)
-    rest = jnp.abs(e + jnp.sign(v) * jnp.where(a_f > 0, reach, 0.0))
     at_rest = jnp.where(a_f > 0, rest <= cp.tol_q / 4, (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v))
     off = jnp.where(a_f > 0, rest > cp.tol_q / 2, (jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
     drifted = (st.mode == DONE) & off
+    placed = (st.mode == STAGE1) & sa & near & at_rest
+    tooth = (st.mode == STAGE1) & sa & near & ~at_rest & (jnp.abs(v) <= cp.saw_v)
     return ModeEvents(
         q2=q2,
         v=v,
@@ -490,10 +533,14 @@ def mode_events(
         ask=ask,
         dv=dv,
         learn=steer_end | (cycle_end & (st.mode == APPROACH) & (cp.adapt_approach > 0)),
-        steer=switch | (steer_end & ~at_rest & sb) | (drifted & sb),
+        steer=switch | (steer_end & ~at_rest & sb) | (drifted & sb & ~near),
         approach=ask & push,
-        done=steer_end & at_rest,
-        to_stage1=(steer_end & ~at_rest & ~sb) | (cycle_end & (st.mode == APPROACH)) | (drifted & ~sb),
+        done=(steer_end & at_rest) | placed,
+        to_stage1=(steer_end & ~at_rest & ~sb)
+        | (cycle_end & ((st.mode == APPROACH) | (st.mode == TOOTH)))
+        | (drifted & (~sb | near)),
+        tooth=tooth,
+        move=jnp.clip(-e * Mp[-1] / Mp[-2], -cp.saw_max, cp.saw_max),
     )
 
 
@@ -505,12 +552,13 @@ def decide_approach(ev: ModeEvents, push, dv) -> ModeEvents:
 
 def only_where(ev: ModeEvents, now) -> ModeEvents:
     """``ev`` with no event where ``now`` is False: a sampled controller decides at its updates."""
-    return ev._replace(**{f: getattr(ev, f) & now for f in ("ask", "learn", "steer", "approach", "done", "to_stage1")})
+    fields = ("ask", "learn", "steer", "approach", "done", "to_stage1", "tooth")
+    return ev._replace(**{f: getattr(ev, f) & now for f in fields})
 
 
 def any_event(ev: ModeEvents):
     """Whether :func:`apply_events` changes the state: False for most trajectories at most steps."""
-    return ev.learn | ev.steer | ev.approach | ev.done | ev.to_stage1
+    return ev.learn | ev.steer | ev.approach | ev.done | ev.to_stage1 | ev.tooth
 
 
 def apply_events(arm: Arm, cp: ControlParams, st: SteerState, t, q2d, dt, ev: ModeEvents) -> SteerState:
@@ -519,8 +567,13 @@ def apply_events(arm: Arm, cp: ControlParams, st: SteerState, t, q2d, dt, ev: Mo
     st = st._replace(gain=jnp.where(ev.learn, learned_gain(cp, st, ev.v, ev.a_f), st.gain))
     started = start_cycle(arm, cp, st, t, ev.q2, ev.v, q2d, dt)
     approaching = approach_cycle(arm, cp, st, t, ev.q2, ev.v, ev.dv, dt)
+    T = dt * jnp.maximum(1.0, jnp.round((saw_slow(cp, ev.a_f) + cp.saw_Tf) / dt))
+    moving = _cycle(st, TOOTH, t, T, ev.move, ev.v, jnp.zeros_like(ev.v))
     new = SteerState(
-        *(jnp.where(ev.steer, a, jnp.where(ev.approach, b, c)) for a, b, c in zip(started, approaching, st))
+        *(
+            jnp.where(ev.steer, a, jnp.where(ev.approach, b, jnp.where(ev.tooth, c, d)))
+            for a, b, c, d in zip(started, approaching, moving, st)
+        )
     )
     return new._replace(mode=jnp.where(ev.done, DONE, jnp.where(ev.to_stage1, STAGE1, new.mode)))
 

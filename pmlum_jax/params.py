@@ -220,6 +220,27 @@ CONTROL = (
         "switch",
         robust=True,
     ),
+    _p(
+        "saw",
+        False,
+        "",
+        "with pl_coulomb: a PL at rest near q2d is positioned by sawtooth moves of link m, slow out "
+        "(the PL's friction carries it along) and fast back (it slips by M_pm / M_pp of the move) (§7.11)",
+        "switch",
+        robust=True,
+    ),
+    _p(
+        "saw_Ts",
+        4.0,
+        "s",
+        "slow phase of a sawtooth move, at least 10 creep times pl_coulomb_v M_pp / pl_coulomb (§7.11)",
+        lo=0,
+        lo_open=True,
+    ),
+    _p("saw_Tf", 0.1, "s", "fast phase of a sawtooth move (§7.11)", lo=0, lo_open=True),
+    _p("saw_reach", 0.5, "rad", "a PL at rest at most this far from q2d is positioned by sawtooth moves (§7.11)", lo=0),
+    _p("saw_max", 0.05, "rad", "largest move of link m in one sawtooth (§7.11)", lo=0, lo_open=True),
+    _p("saw_v", 1e-4, "rad/s", "a PL this slow counts as at rest for a sawtooth move (§7.11)", lo=0, lo_open=True),
     _p("gain_max", 4.0, "", "the learned gain stays within [1 / gain_max, gain_max] (§7.5)", lo=1, robust=16.0),
     _p(
         "dob_tau",

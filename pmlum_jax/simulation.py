@@ -396,7 +396,7 @@ def _on_event_lanes(f, mask, keep, *args, token=None, lanes=None):
 
 
 def _cycling(st: C.SteerState):
-    return (st.mode == C.STEER) | (st.mode == C.APPROACH)
+    return (st.mode == C.STEER) | (st.mode == C.APPROACH) | (st.mode == C.TOOTH)
 
 
 def _observe(scn: Scenario, st: C.SteerState, d_hat, M_ctrl, qd_a0, v0, new: Carry):
@@ -537,7 +537,7 @@ def _advance(scn: Scenario, c: Carry, ev: Carry, st: C.SteerState, k, flags: Fla
     barrier = partial(materialize, token=token)
     plans = C.when(
         flags.steering,
-        lambda: barrier(C.cycle_input(st, (t, t_mid, t + dt), t_mid, barrier)),
+        lambda: barrier(C.cycle_input(st, (t, t_mid, t + dt), t_mid, barrier, scn.ctrl.saw_Tf)),
         ((zero, zero, zero),) * 3,
     )
     hold = None

@@ -323,3 +323,49 @@ def test_planning_with_the_passive_friction_converges_rows_the_frictionless_plan
     aware = run_sweep(dict(d, base=dict(d["base"], pl_coulomb=1e-4)), progress=False)
     ok = [R.success(df, 200.0).mean() for df in (plain, aware)]
     assert ok[0] <= 0.1 and ok[1] >= 0.3
+
+
+# --- sawtooth moves for a rough passive joint (controllers.tooth_input, §7.11) ----------------
+
+
+def test_a_sawtooth_path_is_continuous_and_its_derivatives_are_its_velocity_and_acceleration():
+    """Against central differences of its own offset: out by A over T - Tf, back over Tf,
+    zero outside [0, T)."""
+    from pmlum_jax import controllers as C
+
+    A, T, Tf, h = 0.03, 4.1, 0.1, 1e-6
+    for s in (0.3, 2.0, 3.9, 4.03, 4.07):
+        (a, v, x), (_, _, xp), (_, _, xm) = C.tooth_input(A, T, Tf, (s, s + h, s - h), s)
+        (_, vp, _), (_, vm, _) = C.tooth_input(A, T, Tf, (s + h, s - h), s)
+        assert v == pytest.approx((xp - xm) / (2 * h), rel=1e-6, abs=1e-12)
+        assert a == pytest.approx((vp - vm) / (2 * h), rel=1e-5, abs=1e-9)
+    ends = [C.tooth_input(A, T, Tf, (s,), s)[0][2] for s in (0.0, T - Tf, T - 1e-9, T, -0.1)]
+    np.testing.assert_allclose(ends, [0.0, A, 0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_sawtooth_moves_position_a_rough_pl_on_either_side_of_q2d_where_cycles_cannot():
+    """AAP1 at rest 0.05 rad on either side of q2d with 1e-3 N m of Coulomb friction on the
+    passive joint, planned (pl_coulomb), tolerance 5 mrad: with the sawtooth moves (the robust
+    profile) each run converges and holds without a steering cycle; without them (saw = false)
+    neither does."""
+    q_d = [1.4290, -1.0792, -1.8458]
+    runs = {}
+    for e0 in (-0.05, 0.05):
+        for saw in (True, False):
+            profile = {"profile": "robust"} if saw else robust_entries(("saw",))
+            scn = pj.make_scenario(
+                pj.preset("AAP1"), q_d[:2] + [q_d[2] + e0], q_d, dt=0.002, coulomb=[0.0, 0.0, 1e-3], pl_coulomb=1e-3,
+                tol_q=5e-3, tol_v=5e-3, **profile,
+            )  # fmt: skip
+            runs[(e0, saw)] = pj.simulate(scn, 100.0).metrics
+    for e0 in (-0.05, 0.05):
+        on, off = runs[(e0, True)], runs[(e0, False)]
+        assert on["status"] == "converged" and on["n_cycles"] == 0, on
+        assert abs(on["final_q_error"][-1]) <= 5e-3
+        assert off["status"] != "converged", off
+    # without the passive friction planned the moves never start: the same bits with and without them
+    same = [
+        pj.simulate(pj.make_scenario(pj.preset("AAP1"), q_d[:2] + [q_d[2] + 0.05], q_d, dt=0.002, **p), 30.0)
+        for p in ({"profile": "robust"}, robust_entries(("saw",)))
+    ]
+    np.testing.assert_array_equal(same[0].trajectory["q"], same[1].trajectory["q"])
