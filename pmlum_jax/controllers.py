@@ -200,10 +200,11 @@ def tooth_input(A, T, Tf, s, s_piece):
     on = (s_piece >= 0) & (s_piece < T)
     d = jnp.where(slow, T - Tf, Tf)  # the phase's duration
     k = jnp.pi / d
+    one = jnp.ones_like(k)  # typed: Python constants would make the select float64
+    sign = jnp.where(slow, one, -one)
     out = []
     for x in s:
         sn, cs = sincos(k * jnp.where(slow, x, x - (T - Tf)))
-        sign = jnp.where(slow, 1.0, -1.0)
         acc, vel, pos = sign * A * k * k / 2 * cs, sign * A * k / 2 * sn, A * (1 - sign * cs) / 2
         out.append(tuple(jnp.where(on, y, 0.0) for y in (acc, vel, pos)))
     return tuple(out)
