@@ -36,10 +36,11 @@ PROFILES = {  # name -> [base] entries
 # The laboratory arm also runs the robust profile with these entries (label -> [base] entries):
 # its two causes of failure, one remedied at a time (docs/method.md §7.9).
 HARDWARE_FILE = DOCS / "tuning" / "mc_aap1_hardware.toml"  # its parameter file (set by hand, §7.9)
+HARDWARE_PARAMS = read_params(HARDWARE_FILE)
 HARDWARE_VARIANTS = {
     "robust, P = 25, D = 10": {"profile": "robust", "P": 25.0, "D": 10.0},
-    "docs/tuning/mc_aap1_hardware.toml": read_params(HARDWARE_FILE),
-    "that file, saw = false": {**read_params(HARDWARE_FILE), **robust_entries(("saw",))},
+    "docs/tuning/mc_aap1_hardware.toml": HARDWARE_PARAMS,
+    "that file, saw = false": {**HARDWARE_PARAMS, **robust_entries(("saw",))},
 }
 THRESHOLDS = (0.9, 0.5)
 HOLD = 20.0  # s: a success is converged and held at least this long before the horizon
@@ -595,7 +596,7 @@ def hardware_section(hardware: dict) -> list[str]:
         "The rows after the three profiles: the robust profile with stiffer stage-1 gains (`P = 25`, `D = 10`), "
         "against the hunting of the active joints' Coulomb friction and the observer; the parameter file "
         "`docs/tuning/mc_aap1_hardware.toml` (for `--params`: "
-        + ", ".join(f"`{k} = {_toml(v)}`" for k, v in read_params(HARDWARE_FILE).items() if k != "profile")
+        + ", ".join(f"`{k} = {_toml(v)}`" for k, v in HARDWARE_PARAMS.items() if k != "profile")
         + "), whose planned PL friction lets the sawtooth moves of docs/method.md §7.11 position the PL; "
         "the same without them (`saw = false`).",
         "",
