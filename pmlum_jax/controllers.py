@@ -484,7 +484,8 @@ def mode_events(
     STAGE1. In DONE the links are held; a PL that drifts more than half the tolerance from
     q2d is steered again (a cycle if S_b holds, else STAGE1). With ``pl_coulomb`` (§7.8) the
     switch also asks that the PL's coasting reach gets it to q2d, and "at rest" and "drifted"
-    judge the point where the friction will stop it (within ``tol_q / 4``, beyond ``tol_q / 2``).
+    judge the point where the friction will stop it (within ``tol_q / 4``, beyond ``tol_q / 2``;
+    with ``saw``, within ``saw_tol tol_q``, beyond ``(1 + saw_tol) tol_q / 2``).
     With ``saw`` as well (§7.11), a PL whose point of rest lies within ``saw_reach`` of q2d is
     neither switched nor approached: in STAGE1 with S_a and the PL slower than ``saw_v`` it is
     DONE if at rest, else link m makes a sawtooth move (TOOTH, which ends in STAGE1); a PL that
@@ -520,9 +521,13 @@ def mode_events(
         approaching, lambda: approach_push(cp, q2, v, q2d, sb, a_f), (jnp.zeros((), bool), jnp.zeros_like(v))
     )
     steer_end = cycle_end & (st.mode == STEER)
-    # with friction the PL is judged by where it will come to rest (§7.8)
-    at_rest = jnp.where(a_f > 0, rest <= cp.tol_q / 4, (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v))
-    off = jnp.where(a_f > 0, rest > cp.tol_q / 2, (jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
+    # with friction the PL is judged by where it will come to rest (§7.8); the sawtooth moves
+    # can still place a PL that rests off q2d, so with them it may rest further off (§7.11)
+    tol_rest = cp.tol_q * jnp.where(cp.saw > 0, cp.saw_tol, 0.25)
+    at_rest = jnp.where(a_f > 0, rest <= tol_rest, (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v))
+    off = jnp.where(
+        a_f > 0, rest > (tol_rest + cp.tol_q) / 2, (jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2)
+    )
     drifted = (st.mode == DONE) & off
     placed = (st.mode == STAGE1) & sa & near & at_rest
     tooth = (st.mode == STAGE1) & sa & near & ~at_rest & (jnp.abs(v) <= cp.saw_v)

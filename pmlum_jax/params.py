@@ -241,6 +241,16 @@ CONTROL = (
     _p("saw_reach", 0.5, "rad", "a PL at rest at most this far from q2d is positioned by sawtooth moves (§7.11)", lo=0),
     _p("saw_max", 0.05, "rad", "largest move of link m in one sawtooth (§7.11)", lo=0, lo_open=True),
     _p("saw_v", 1e-4, "rad/s", "a PL this slow counts as at rest for a sawtooth move (§7.11)", lo=0, lo_open=True),
+    _p(
+        "saw_tol",
+        0.5,
+        "",
+        "with saw, a PL whose point of rest is within saw_tol tol_q of q2d is done; it leaves DONE "
+        "beyond (1 + saw_tol) tol_q / 2 (§7.11)",
+        lo=0,
+        lo_open=True,
+        hi=1,
+    ),
     _p("gain_max", 4.0, "", "the learned gain stays within [1 / gain_max, gain_max] (§7.5)", lo=1, robust=16.0),
     _p(
         "dob_tau",

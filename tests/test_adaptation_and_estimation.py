@@ -343,6 +343,31 @@ def test_a_sawtooth_path_is_continuous_and_its_derivatives_are_its_velocity_and_
     np.testing.assert_allclose(ends, [0.0, A, 0.0, 0.0, 0.0], atol=1e-12)
 
 
+@pytest.mark.parametrize("saw_tol", [0.5, 0.25])
+def test_with_sawtooth_moves_a_pl_at_rest_is_done_within_saw_tol_and_leaves_done_past_its_midpoint(saw_tol):
+    """AAP1 with its links at rest at their targets and a planned rough PL (tol_q 5 mrad): a PL
+    resting 0.3 tol_q off q2d is DONE from stage 1 when saw_tol = 0.5, and gets a sawtooth move
+    when saw_tol = 0.25; one resting 0.7 tol_q off stays DONE when saw_tol = 0.5 (it leaves
+    beyond 0.75 tol_q) and goes back to stage 1 when saw_tol = 0.25 (beyond 0.625 tol_q)."""
+    from pmlum_jax.model import mass_matrix
+
+    arm = pj.preset("AAP1")
+    entries = {**robust_entries(("identify",)), "pl_coulomb": 1e-3, "tol_q": 5e-3, "saw_tol": saw_tol}
+    cp = _cp(**entries)  # identify off: the controller's model is the preset's
+
+    def events(mode, frac):
+        q = jnp.array([Q_D[0], Q_D[1], Q_D[2] + frac * 5e-3])
+        Mp = jnp.asarray(mass_matrix(arm, q))[-1]
+        st = _state(mode=jnp.int32(mode))
+        return C.mode_events(arm, cp, st, 1.0, q, jnp.zeros(3), jnp.array(Q_D), 1e-3, Mp)
+
+    placed, kept = events(C.STAGE1, 0.3), events(C.DONE, 0.7)
+    assert float(placed.a_f) > 0
+    wide = saw_tol == 0.5
+    assert (bool(placed.done), bool(placed.tooth)) == (wide, not wide)
+    assert bool(kept.to_stage1) == (not wide) and not bool(kept.done)
+
+
 def test_sawtooth_moves_position_a_rough_pl_on_either_side_of_q2d_where_cycles_cannot():
     """AAP1 at rest 0.05 rad on either side of q2d with 1e-3 N m of Coulomb friction on the
     passive joint, planned (pl_coulomb), tolerance 5 mrad: with the sawtooth moves (the robust
