@@ -28,9 +28,9 @@ class SteerState(NamedTuple):
     """Discrete controller state held in the scan carry between steps."""
 
     mode: jnp.ndarray  # STAGE1, STEER, DONE, APPROACH or TOOTH (a sawtooth move, §7.11)
-    t_c: jnp.ndarray  # start time of the current cycle (steering or approach)
-    T: jnp.ndarray  # its period (eq. 41, or approach_T)
-    A: jnp.ndarray  # its amplitude (eq. 43, or the approach amplitude of §7.2)
+    t_c: jnp.ndarray  # start time of the current cycle (steering, approach or sawtooth move)
+    T: jnp.ndarray  # its period (eq. 41, approach_T, or the move's T_s + T_f of §7.11)
+    A: jnp.ndarray  # its amplitude (eq. 43, the approach amplitude of §7.2, or the move's offset)
     n_cycles: jnp.ndarray  # steering cycles started so far
     n_approach: jnp.ndarray  # approach cycles started so far
     v_c: jnp.ndarray  # PL velocity at the start of the current cycle
@@ -485,7 +485,7 @@ def mode_events(
     q2d is steered again (a cycle if S_b holds, else STAGE1). With ``pl_coulomb`` (§7.8) the
     switch also asks that the PL's coasting reach gets it to q2d, and "at rest" and "drifted"
     judge the point where the friction will stop it (within ``tol_q / 4``, beyond ``tol_q / 2``;
-    with ``saw``, within ``saw_tol tol_q``, beyond ``(1 + saw_tol) tol_q / 2``).
+    with ``saw``, within ``saw_tol tol_q``, and "drifted" its angle beyond ``(1 + saw_tol) tol_q / 2``).
     With ``saw`` as well (§7.11), a PL whose point of rest lies within ``saw_reach`` of q2d is
     neither switched nor approached: in STAGE1 with S_a and the PL slower than ``saw_v`` it is
     DONE if at rest, else link m makes a sawtooth move (TOOTH, which ends in STAGE1); a PL that
@@ -522,12 +522,13 @@ def mode_events(
     )
     steer_end = cycle_end & (st.mode == STEER)
     # with friction the PL is judged by where it will come to rest (§7.8); the sawtooth moves
-    # can still place a PL that rests off q2d, so with them it may rest further off (§7.11)
-    tol_rest = cp.tol_q * jnp.where(cp.saw > 0, cp.saw_tol, 0.25)
+    # can still place a PL that rests off q2d, so with them it may rest further off, and it
+    # leaves DONE by its angle alone: finite-difference velocities throw its point of rest (§7.11)
+    saw = cp.saw > 0
+    tol_rest = cp.tol_q * jnp.where(saw, cp.saw_tol, 0.25)
     at_rest = jnp.where(a_f > 0, rest <= tol_rest, (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v))
-    off = jnp.where(
-        a_f > 0, rest > (tol_rest + cp.tol_q) / 2, (jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2)
-    )
+    rest_off = jnp.where(saw, jnp.abs(e) > (tol_rest + cp.tol_q) / 2, rest > cp.tol_q / 2)
+    off = jnp.where(a_f > 0, rest_off, (jnp.abs(e) > cp.tol_q / 2) | (jnp.abs(v) > cp.tol_v / 2))
     drifted = (st.mode == DONE) & off
     placed = (st.mode == STAGE1) & sa & near & at_rest
     tooth = (st.mode == STAGE1) & sa & near & ~at_rest & (jnp.abs(v) <= cp.saw_v)

@@ -246,7 +246,7 @@ CONTROL = (
         0.5,
         "",
         "with saw, a PL whose point of rest is within saw_tol tol_q of q2d is done; it leaves DONE "
-        "beyond (1 + saw_tol) tol_q / 2 (§7.11)",
+        "when its angle is beyond (1 + saw_tol) tol_q / 2 (§7.11)",
         lo=0,
         lo_open=True,
         hi=1,

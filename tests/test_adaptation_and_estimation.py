@@ -348,24 +348,29 @@ def test_with_sawtooth_moves_a_pl_at_rest_is_done_within_saw_tol_and_leaves_done
     """AAP1 with its links at rest at their targets and a planned rough PL (tol_q 5 mrad): a PL
     resting 0.3 tol_q off q2d is DONE from stage 1 when saw_tol = 0.5, and gets a sawtooth move
     when saw_tol = 0.25; one resting 0.7 tol_q off stays DONE when saw_tol = 0.5 (it leaves
-    beyond 0.75 tol_q) and goes back to stage 1 when saw_tol = 0.25 (beyond 0.625 tol_q)."""
+    beyond 0.75 tol_q) and goes back to stage 1 when saw_tol = 0.25 (beyond 0.625 tol_q). In
+    DONE it is judged by its angle: a velocity reading of one 17-bit count per millisecond
+    (whose point of rest would be 0.05 rad on) does not take it out."""
     from pmlum_jax.model import mass_matrix
 
     arm = pj.preset("AAP1")
     entries = {**robust_entries(("identify",)), "pl_coulomb": 1e-3, "tol_q": 5e-3, "saw_tol": saw_tol}
     cp = _cp(**entries)  # identify off: the controller's model is the preset's
 
-    def events(mode, frac):
+    def events(mode, frac, v=0.0):
         q = jnp.array([Q_D[0], Q_D[1], Q_D[2] + frac * 5e-3])
         Mp = jnp.asarray(mass_matrix(arm, q))[-1]
         st = _state(mode=jnp.int32(mode))
-        return C.mode_events(arm, cp, st, 1.0, q, jnp.zeros(3), jnp.array(Q_D), 1e-3, Mp)
+        return C.mode_events(arm, cp, st, 1.0, q, jnp.array([0.0, 0.0, v]), jnp.array(Q_D), 1e-3, Mp)
 
     placed, kept = events(C.STAGE1, 0.3), events(C.DONE, 0.7)
     assert float(placed.a_f) > 0
     wide = saw_tol == 0.5
     assert (bool(placed.done), bool(placed.tooth)) == (wide, not wide)
     assert bool(kept.to_stage1) == (not wide) and not bool(kept.done)
+    count = 2 * np.pi / 131072 / 1e-3
+    read = events(C.DONE, 0.3, count)
+    assert float(C.coast_reach(cp, read.a_f, read.v)) > 0.05 and not bool(read.to_stage1)
 
 
 def test_sawtooth_moves_position_a_rough_pl_on_either_side_of_q2d_where_cycles_cannot():
