@@ -399,3 +399,17 @@ def test_sawtooth_moves_position_a_rough_pl_on_either_side_of_q2d_where_cycles_c
         for p in ({"profile": "robust"}, robust_entries(("saw",)))
     ]
     np.testing.assert_array_equal(same[0].trajectory["q"], same[1].trajectory["q"])
+
+
+@pytest.mark.slow  # 200 rows of 200 s at dt = 1 ms
+def test_the_laboratory_arm_with_its_parameter_file_converges_and_holds_95_percent():
+    """Target (c) of the outside-the-box issue, as docs/robustness.md and the README state it:
+    the 200 rows of sweeps/mc_aap1_hardware.toml with docs/tuning/mc_aap1_hardware.toml (the
+    sawtooth moves of the robust profile) converge and hold at least 20 s before the horizon
+    in >= 95 % of rows (the page: 98.5 %)."""
+    from analysis import robustness as R
+    from pmlum_jax.sweep import run_sweep
+
+    d = R.hardware_definition("file", R.HARDWARE_PARAMS, quick=False)
+    df = run_sweep(d, progress=False)
+    assert len(df) == 200 and R.success(df, d["run"]["t_final"]).mean() >= 0.95
