@@ -39,6 +39,11 @@ class SteerState(NamedTuple):
     coef: jnp.ndarray  # the inertia coefficients c_ij (i <= j) identified online (§7.10, :mod:`~pmlum_jax.identify`)
 
 
+def cycling(mode):
+    """Whether ``mode`` runs a cycle of link m (a steering or approach cycle, or a sawtooth move)."""
+    return (mode == STEER) | (mode == APPROACH) | (mode == TOOTH)
+
+
 def when(flag, compute, skipped):
     """``compute()``, or ``skipped`` (what it would give) where the batch-level ``flag`` is
     False: a ``lax.cond``, so the work is skipped for the whole batch; ``flag`` True or False
@@ -238,10 +243,9 @@ def active_accel(cp: ControlParams, st: SteerState, q, qd, q_d, plan=None, steer
 
     def follow():
         u, u1, u2 = plan
-        tooth = st.mode == TOOTH
-        gain = jnp.where(tooth, 1.0, cp.link_m_feedback)
+        gain = jnp.where(st.mode == TOOTH, 1.0, cp.link_m_feedback)
         fb = gain * (cp.P[-1] * (q_d[-2] + u2 - q[-2]) + cp.D[-1] * (u1 - qd[-2]))
-        return jnp.where((st.mode == STEER) | (st.mode == APPROACH) | tooth, u + fb, v[m - 1])
+        return jnp.where(cycling(st.mode), u + fb, v[m - 1])
 
     last = when(False if plan is None else steering, follow, v[m - 1])
     return [v[j] for j in range(m - 1)] + [last]
@@ -500,7 +504,7 @@ def mode_events(
     q2d = q_d[-1]
     q2, v = settled_pl(cp, q, qd, q_d, Mp)
     e = wrap(q2 - q2d)
-    cycle_end = ((st.mode == STEER) | (st.mode == APPROACH) | (st.mode == TOOTH)) & (t - st.t_c >= st.T - 1e-6 * dt)
+    cycle_end = cycling(st.mode) & (t - st.t_c >= st.T - 1e-6 * dt)
     sa = s_a(cp, q, qd, q_d)
     if barrier is not None:
         q2, v, e, cycle_end, sa = barrier((q2, v, e, cycle_end, sa))
@@ -512,7 +516,8 @@ def mode_events(
     unfit = (jnp.abs(e) > cp.approach_wait * jnp.abs(v)) | too_fast | (reach < jnp.abs(e))
     # a PL that comes to rest near q2d is positioned by sawtooth moves (§7.11) instead
     rest = jnp.abs(e + jnp.sign(v) * jnp.where(a_f > 0, reach, 0.0))  # where the friction stops it
-    near = (cp.saw > 0) & (a_f > 0) & (rest <= cp.saw_reach)
+    saw = cp.saw > 0
+    near = saw & (a_f > 0) & (rest <= cp.saw_reach)
     switch = (st.mode == STAGE1) & sa & s_b(q2, v, q2d, cp.sb_margin) & ~(approach_on & unfit) & ~near
     if barrier is not None:
         sb, switch = barrier((sb, switch))
@@ -524,7 +529,6 @@ def mode_events(
     # with friction the PL is judged by where it will come to rest (§7.8); the sawtooth moves
     # can still place a PL that rests off q2d, so with them it may rest further off, and it
     # leaves DONE by its angle alone: finite-difference velocities throw its point of rest (§7.11)
-    saw = cp.saw > 0
     tol_rest = cp.tol_q * jnp.where(saw, cp.saw_tol, 0.25)
     at_rest = jnp.where(a_f > 0, rest <= tol_rest, (jnp.abs(e) <= cp.stop_q) & (jnp.abs(v) <= cp.stop_v))
     rest_off = jnp.where(saw, jnp.abs(e) > (tol_rest + cp.tol_q) / 2, rest > cp.tol_q / 2)

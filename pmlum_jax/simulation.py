@@ -395,10 +395,6 @@ def _on_event_lanes(f, mask, keep, *args, token=None, lanes=None):
     return jax.lax.switch((count > 0).astype(jnp.int32) + (count > K), [lambda: keep, few, lambda: jax.vmap(f)(*args)])
 
 
-def _cycling(st: C.SteerState):
-    return (st.mode == C.STEER) | (st.mode == C.APPROACH) | (st.mode == C.TOOTH)
-
-
 def _observe(scn: Scenario, st: C.SteerState, d_hat, M_ctrl, qd_a0, v0, new: Carry):
     """The observer's estimate after a step run in mode ``st`` from active velocities
     ``qd_a0`` with commanded accelerations ``v0`` (and the controller's mass matrix
@@ -498,7 +494,7 @@ def _step(scn: Scenario, coef, record: bool, token, c: Carry, k):
         C.apply_events, C.any_event(events), c.steer, arm, cp, c.steer, t, scn.q_d[:, -1], scn.dt, events, token=token
     )
     flags = Flags(
-        steering=_any(_cycling(st)),
+        steering=_any(C.cycling(st.mode)),
         disturbed=_any(scn.dist != 0) | _any(c.d_hat != 0),
         observing=_any(cp.dob_tau > 0),
         identifying=_any(cp.identify > 0),

@@ -331,8 +331,6 @@ def test_planning_with_the_passive_friction_converges_rows_the_frictionless_plan
 def test_a_sawtooth_path_is_continuous_and_its_derivatives_are_its_velocity_and_acceleration():
     """Against central differences of its own offset: out by A over T - Tf, back over Tf,
     zero outside [0, T)."""
-    from pmlum_jax import controllers as C
-
     A, T, Tf, h = 0.03, 4.1, 0.1, 1e-6
     for s in (0.3, 2.0, 3.9, 4.03, 4.07):
         (a, v, x), (_, _, xp), (_, _, xm) = C.tooth_input(A, T, Tf, (s, s + h, s - h), s)
